@@ -1,0 +1,328 @@
+"""Action manifolds and their priors (paper Sec. III-A-1 and III-C).
+
+A point is a torch tensor whose last axis holds the ambient coordinates of one point; every operation
+broadcasts over the leading axes. An action chunk of horizon Tp is one point of the power manifold
+A^Tp, stored as (..., Tp, D): `Power(A, Tp)`, where A is a factor or a `Product` of factors laid out
+side by side on the last axis (Franka Kitchen: Product(Euclidean(3), Sphere(3), Euclidean(2)), D = 9).
+
+Every manifold provides, in closed form:
+    exp(x, v)                Exp_x(v)
+    log(x, y)                Log_x(y), the inverse of exp inside the injectivity radius
+    proj(x)                  Pi_M, the closest point of M (normalisation on spheres)
+    proj_tangent(x, v)       Pi_{T_xM}, the orthogonal projection onto the tangent space at x
+    inner(x, u, v), norm(x, v), dist(x, y)     the (product) metric; they reduce the point axes
+    geodesic(x0, x1, tau)    (gamma(tau), gamma'(tau)) with gamma(tau) = Exp_x0(tau Log_x0(x1)):
+                             gamma(0) = x0 and gamma(1) = x1, as the conditional path of the paper.
+
+`tau` is a float or a tensor that broadcasts against x0[..., :1]; `as_time` reshapes a batch of times.
+Values and gradients stay finite for coincident, nearby and antipodal points and for zero tangent
+vectors. At the cut locus (y = -x on a sphere) Log is not unique; we return one vector of length pi.
+
+Priors (Sec. III-C): `StandardGaussian` on Euclidean factors, `WrappedGaussian`, `UniformSphere` and
+`UniformHemisphere` on spherical ones, `ProductPrior` to combine them and `make_prior` to build the
+paper's default from demonstrated points; `frechet_mean` and `flip_to_hemisphere` (quaternion sign).
+"""
+import torch
+
+# Below this angle the ratios sin(x)/x and x/sin(x) switch to their Taylor series, whose error there
+# (x^6/5040 and 31x^6/15120) is under float64 rounding; this also keeps their gradients accurate.
+_SMALL_ANGLE = 1e-2
+
+
+def as_time(tau, x):
+    """Reshape per-sample times (B,) so they broadcast against points x of shape (B, ...)."""
+    return tau.reshape(tau.shape + (1,) * (x.dim() - tau.dim()))
+
+
+def _norm(v, keepdim=False):
+    """Euclidean norm over the last axis, with gradient 0 (not NaN) at v = 0."""
+    sq = (v * v).sum(-1, keepdim=keepdim)
+    nonzero = sq > 0
+    return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+def _sin_over(x):
+    """sin(x) / x, equal to 1 at x = 0."""
+    small = x < _SMALL_ANGLE
+    safe = torch.where(small, torch.ones_like(x), x)
+    x2 = x * x
+    return torch.where(small, 1 - x2 / 6 * (1 - x2 / 20), torch.sin(safe) / safe)
+
+
+class Manifold:
+    """Operations that follow from the closed forms of a subclass."""
+
+    dim: int  # intrinsic dimension
+    ambient_dim: int  # size of the last axis
+
+    def norm(self, x, v):
+        sq = self.inner(x, v, v)
+        nonzero = sq > 0
+        return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+class Euclidean(Manifold):
+    """R^n with the standard metric; Pi_M and Pi_{T_xM} are the identity."""
+
+    def __init__(self, n):
+        self.dim = self.ambient_dim = n
+
+    def __repr__(self):
+        return f"Euclidean({self.dim})"
+
+    def exp(self, x, v):
+        return x + v
+
+    def log(self, x, y):
+        return y - x
+
+    def proj(self, x):
+        return x
+
+    def proj_tangent(self, x, v):
+        return v
+
+    def inner(self, x, u, v):
+        return (u * v).sum(-1)
+
+    def dist(self, x, y):
+        return _norm(y - x)
+
+    def geodesic(self, x0, x1, tau):
+        velocity = x1 - x0
+        point = x0 + tau * velocity
+        return point, velocity.expand_as(point)
+
+
+class Sphere(Manifold):
+    """The unit sphere S^n in R^(n+1) with the metric induced by the ambient space."""
+
+    def __init__(self, n):
+        self.dim, self.ambient_dim = n, n + 1
+
+    def __repr__(self):
+        return f"Sphere({self.dim})"
+
+    def proj(self, x):
+        return x / _norm(x, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny)
+
+    def proj_tangent(self, x, v):
+        return v - (x * v).sum(-1, keepdim=True) * x
+
+    def inner(self, x, u, v):
+        return (u * v).sum(-1)
+
+    def dist(self, x, y):
+        # 2 atan2(|x - y|, |x + y|) keeps full precision at 0 and at pi, where acos(<x, y>) loses it.
+        return 2 * torch.atan2(_norm(x - y), _norm(x + y))
+
+    def exp(self, x, v):
+        theta = _norm(v, keepdim=True)
+        return self.proj(torch.cos(theta) * x + _sin_over(theta) * v)
+
+    def log(self, x, y):
+        u = self.proj_tangent(x, y)  # points from x towards y, length sin(theta)
+        theta = self.dist(x, y).unsqueeze(-1)
+        eps = torch.finfo(u.dtype).eps
+        # At the cut locus y = -x every direction is a geodesic and u ~ 0 has none: take the tangent
+        # direction of the coordinate axis least aligned with x, so that Exp_x(Log_x(y)) = y still holds.
+        cut = (_norm(u, keepdim=True) <= eps) & (theta > 1)
+        axis = torch.nn.functional.one_hot(x.abs().argmin(-1), x.shape[-1]).to(x.dtype)
+        u = torch.where(cut, self.proj_tangent(x, axis), u)
+        small = theta < _SMALL_ANGLE
+        t2 = theta * theta
+        # theta / |u| = theta / sin(theta) off the cut locus
+        ratio = torch.where(small, 1 + t2 / 6 + 7 * t2 * t2 / 360, theta / _norm(u, keepdim=True).clamp_min(eps))
+        return ratio * u
+
+    def geodesic(self, x0, x1, tau):
+        v = self.log(x0, x1)
+        theta = _norm(v, keepdim=True)
+        point = self.exp(x0, tau * v)
+        velocity = torch.cos(tau * theta) * v - theta * torch.sin(tau * theta) * x0
+        return point, velocity
+
+
+class Product(Manifold):
+    """M_1 x ... x M_k, the factors' coordinates side by side on the last axis; the product metric."""
+
+    def __init__(self, *factors):
+        if not factors:
+            raise ValueError("Product needs at least one factor")
+        self.factors = factors
+        self.sizes = [f.ambient_dim for f in factors]
+        self.dim = sum(f.dim for f in factors)
+        self.ambient_dim = sum(self.sizes)
+
+    def __repr__(self):
+        return "Product(" + ", ".join(map(repr, self.factors)) + ")"
+
+    def split(self, x):
+        """The coordinates of each factor, in order."""
+        if x.shape[-1] != self.ambient_dim:
+            raise ValueError(f"{self!r} expects a last axis of size {self.ambient_dim}, got shape {tuple(x.shape)}")
+        return torch.split(x, self.sizes, dim=-1)
+
+    def _map(self, name, *args):
+        return torch.cat([getattr(f, name)(*parts) for f, *parts in zip(self.factors, *map(self.split, args))], -1)
+
+    def exp(self, x, v):
+        return self._map("exp", x, v)
+
+    def log(self, x, y):
+        return self._map("log", x, y)
+
+    def proj(self, x):
+        return self._map("proj", x)
+
+    def proj_tangent(self, x, v):
+        return self._map("proj_tangent", x, v)
+
+    def inner(self, x, u, v):
+        return sum(f.inner(*p) for f, *p in zip(self.factors, self.split(x), self.split(u), self.split(v)))
+
+    def dist(self, x, y):
+        return _norm(torch.stack([f.dist(*p) for f, *p in zip(self.factors, self.split(x), self.split(y))], -1))
+
+    def geodesic(self, x0, x1, tau):
+        pairs = [f.geodesic(p0, p1, tau) for f, p0, p1 in zip(self.factors, self.split(x0), self.split(x1))]
+        return torch.cat([p for p, _ in pairs], -1), torch.cat([v for _, v in pairs], -1)
+
+
+class Power(Manifold):
+    """A^n over points (..., n, D): n copies of A under the product metric, e.g. the chunk manifold A^Tp.
+
+    The closed forms of A act on each copy; the metric sums over the copies."""
+
+    def __init__(self, factor, n):
+        self.factor, self.n = factor, n
+        self.dim, self.ambient_dim = n * factor.dim, factor.ambient_dim
+
+    def __repr__(self):
+        return f"Power({self.factor!r}, {self.n})"
+
+    def exp(self, x, v):
+        return self.factor.exp(x, v)
+
+    def log(self, x, y):
+        return self.factor.log(x, y)
+
+    def proj(self, x):
+        return self.factor.proj(x)
+
+    def proj_tangent(self, x, v):
+        return self.factor.proj_tangent(x, v)
+
+    def inner(self, x, u, v):
+        return self.factor.inner(x, u, v).sum(-1)
+
+    def dist(self, x, y):
+        return _norm(self.factor.dist(x, y))
+
+    def geodesic(self, x0, x1, tau):
+        return self.factor.geodesic(x0, x1, tau)
+
+
+def frechet_mean(manifold, points, steps=200, tol=1e-10):
+    """argmin_m sum_i dist(m, x_i)^2 over points (N, D), by Riemannian gradient descent.
+
+    The step m <- Exp_m(mean_i Log_m(x_i)) is the gradient step of half the mean squared distance
+    with unit step size; on a Euclidean space it lands on the arithmetic mean at once."""
+    if points.dim() != 2 or points.shape[0] == 0:
+        raise ValueError(f"frechet_mean expects points shaped (N, D) with N > 0, got {tuple(points.shape)}")
+    m = points[_norm(points - points.mean(0)).argmin()]  # start at the point nearest the ambient mean
+    for _ in range(steps):
+        grad = manifold.log(m, points).mean(0)
+        m = manifold.exp(m, grad)
+        if manifold.norm(m, grad) < tol:
+            break
+    return m
+
+
+def flip_to_hemisphere(q, center):
+    """Replace q by -q wherever <q, center> < 0: pins unit quaternions to the hemisphere of `center`."""
+    return torch.where((q * center).sum(-1, keepdim=True) < 0, -q, q)
+
+
+class StandardGaussian:
+    """N(0, I) on Euclidean(n)."""
+
+    def __init__(self, n, dtype=torch.float32):
+        self.manifold, self.dtype = Euclidean(n), dtype
+
+    def sample(self, shape, generator=None, device=None):
+        return torch.randn(*shape, self.manifold.dim, generator=generator, dtype=self.dtype, device=device)
+
+
+class WrappedGaussian:
+    """Exp_mean(v) with v ~ N(0, scale^2 I) on the tangent space of the sphere at `mean`."""
+
+    def __init__(self, mean, scale=1.0):
+        self.manifold, self.mean, self.scale = Sphere(mean.shape[-1] - 1), mean, scale
+
+    def sample(self, shape, generator=None, device=None):
+        mean = self.mean.to(device) if device is not None else self.mean
+        xi = torch.randn(*shape, mean.shape[-1], generator=generator, dtype=mean.dtype, device=mean.device)
+        return self.manifold.exp(mean, self.scale * self.manifold.proj_tangent(mean, xi))
+
+
+class UniformSphere:
+    """The uniform distribution on S^n: a normalised standard Gaussian in R^(n+1)."""
+
+    def __init__(self, n, dtype=torch.float32):
+        self.manifold, self.dtype = Sphere(n), dtype
+
+    def sample(self, shape, generator=None, device=None):
+        xi = torch.randn(*shape, self.manifold.ambient_dim, generator=generator, dtype=self.dtype, device=device)
+        return self.manifold.proj(xi)
+
+
+class UniformHemisphere:
+    """The uniform distribution on the closed hemisphere {x : <x, center> >= 0} of S^n."""
+
+    def __init__(self, center):
+        self.center = center
+        self.uniform = UniformSphere(center.shape[-1] - 1, dtype=center.dtype)
+        self.manifold = self.uniform.manifold
+
+    def sample(self, shape, generator=None, device=None):
+        center = self.center.to(device) if device is not None else self.center
+        # x -> -x is an isometry that carries the other hemisphere onto this one, so uniformity is kept.
+        return flip_to_hemisphere(self.uniform.sample(shape, generator, center.device), center)
+
+
+class ProductPrior:
+    """Independent priors on the factors of a Product, concatenated on the last axis."""
+
+    def __init__(self, *priors):
+        self.priors = priors
+        self.manifold = Product(*(p.manifold for p in priors))
+
+    def sample(self, shape, generator=None, device=None):
+        return torch.cat([p.sample(shape, generator, device) for p in self.priors], -1)
+
+
+def make_prior(manifold, points, sphere="wrapped", scale=1.0):
+    """The prior rho_0 of Sec. III-C on one action manifold A (a factor or a Product of factors).
+
+    Euclidean factors get N(0, I). Spherical factors get, by `sphere`: "wrapped" (a wrapped Gaussian of
+    the given scale centred at the Frechet mean of that factor's demonstrated points), "uni" (uniform on
+    the sphere) or "hemi" (uniform on the closed hemisphere of that mean). `points` (N, D) are the
+    demonstrated actions; the prior of a chunk draws its Tp actions independently: sample((B, Tp))."""
+    if sphere not in ("wrapped", "uni", "hemi"):
+        raise ValueError(f"sphere prior must be 'wrapped', 'uni' or 'hemi', got {sphere!r}")
+    factors = manifold.factors if isinstance(manifold, Product) else (manifold,)
+    parts = manifold.split(points) if isinstance(manifold, Product) else (points,)
+    priors = []
+    for factor, x in zip(factors, parts):
+        if isinstance(factor, Euclidean):
+            priors.append(StandardGaussian(factor.dim, dtype=points.dtype))
+        elif isinstance(factor, Sphere):
+            if sphere == "uni":
+                priors.append(UniformSphere(factor.dim, dtype=points.dtype))
+                continue
+            mean = frechet_mean(factor, x.reshape(-1, factor.ambient_dim))
+            priors.append(WrappedGaussian(mean, scale) if sphere == "wrapped" else UniformHemisphere(mean))
+        else:
+            raise TypeError(f"make_prior has no prior for the factor {factor!r}")
+    return priors[0] if len(priors) == 1 else ProductPrior(*priors)

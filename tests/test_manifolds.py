@@ -1,0 +1,230 @@
+"""manifolds.py against closed forms, identities and finite differences (Sec. III-A-1, III-C)."""
+import math
+
+import pytest
+import torch
+from analytic import random_point, random_tangent
+
+from manifolds import (Euclidean, Power, Product, Sphere, StandardGaussian, UniformHemisphere, UniformSphere,
+                       WrappedGaussian, flip_to_hemisphere, frechet_mean, make_prior)
+
+KITCHEN = Product(Euclidean(3), Sphere(3), Euclidean(2))
+MANIFOLDS = [Euclidean(3), Sphere(2), Sphere(3), KITCHEN, Power(Sphere(2), 4), Power(KITCHEN, 3)]
+IDS = [repr(m) for m in MANIFOLDS]
+
+
+def spheres_of(manifold):
+    """The spherical factors of a manifold and slices of the last axis where they live."""
+    m = manifold.factor if isinstance(manifold, Power) else manifold
+    factors, start, out = (m.factors if isinstance(m, Product) else (m,)), 0, []
+    for f in factors:
+        if isinstance(f, Sphere):
+            out.append(slice(start, start + f.ambient_dim))
+        start += f.ambient_dim
+    return out
+
+
+def short_tangent(manifold, x, gen, max_angle=2.5):
+    """A tangent vector whose spherical parts are shorter than max_angle (inside the injectivity radius)."""
+    v = random_tangent(manifold, x, generator=gen)
+    for sl in spheres_of(manifold):
+        part = v[..., sl]
+        length = part.norm(dim=-1, keepdim=True)
+        v[..., sl] = part / length * max_angle * torch.rand(length.shape, dtype=x.dtype, generator=gen)
+    return v
+
+
+@pytest.mark.parametrize("manifold", MANIFOLDS, ids=IDS)
+def test_exp_log_inverse(manifold):
+    gen = torch.Generator().manual_seed(0)
+    x = random_point(manifold, (64,), generator=gen)
+    v = short_tangent(manifold, x, gen)
+    torch.testing.assert_close(manifold.log(x, manifold.exp(x, v)), v, atol=1e-9, rtol=1e-9)  # Log o Exp = id
+    y = random_point(manifold, (64,), generator=gen)
+    torch.testing.assert_close(manifold.exp(x, manifold.log(x, y)), y, atol=1e-9, rtol=1e-9)  # Exp o Log = id
+    torch.testing.assert_close(manifold.norm(x, manifold.log(x, y)), manifold.dist(x, y), atol=1e-9, rtol=1e-9)
+
+
+@pytest.mark.parametrize("manifold", MANIFOLDS, ids=IDS)
+def test_geodesic_endpoints_speed_and_velocity(manifold):
+    gen = torch.Generator().manual_seed(1)
+    x0, x1 = random_point(manifold, (32,), generator=gen), random_point(manifold, (32,), generator=gen)
+    extra = (1,) * (x0.dim() - 1)
+    for tau, expected in ((0.0, x0), (1.0, x1)):
+        torch.testing.assert_close(manifold.geodesic(x0, x1, torch.full(extra, tau, dtype=x0.dtype))[0], expected)
+    tau = torch.rand(32, *extra, dtype=x0.dtype, generator=gen)
+    point, velocity = manifold.geodesic(x0, x1, tau)
+    torch.testing.assert_close(manifold.norm(point, velocity), manifold.dist(x0, x1))  # constant speed = length
+    torch.testing.assert_close(manifold.proj_tangent(point, velocity), velocity)  # tangent at gamma(tau)
+    h = 1e-6
+    fd = (manifold.geodesic(x0, x1, tau + h)[0] - manifold.geodesic(x0, x1, tau - h)[0]) / (2 * h)
+    torch.testing.assert_close(velocity, fd, atol=1e-7, rtol=1e-6)
+    torch.testing.assert_close(point, manifold.exp(x0, tau * manifold.log(x0, x1)))
+
+
+@pytest.mark.parametrize("manifold", MANIFOLDS, ids=IDS)
+def test_projections_idempotent(manifold):
+    gen = torch.Generator().manual_seed(2)
+    shape = (16, manifold.n, manifold.ambient_dim) if isinstance(manifold, Power) else (16, manifold.ambient_dim)
+    ambient = 3 * torch.randn(shape, dtype=torch.float64, generator=gen)
+    x = manifold.proj(ambient)
+    torch.testing.assert_close(manifold.proj(x), x)
+    for sl in spheres_of(manifold):
+        torch.testing.assert_close(x[..., sl].norm(dim=-1), torch.ones(x.shape[:-1], dtype=x.dtype))
+        # the closest point of the sphere is the radial one
+        torch.testing.assert_close(x[..., sl], ambient[..., sl] / ambient[..., sl].norm(dim=-1, keepdim=True))
+    v = manifold.proj_tangent(x, ambient)
+    torch.testing.assert_close(manifold.proj_tangent(x, v), v)
+    for sl in spheres_of(manifold):
+        torch.testing.assert_close((x[..., sl] * v[..., sl]).sum(-1), torch.zeros(x.shape[:-1], dtype=x.dtype))
+    # orthogonal projection: the residual is orthogonal to every tangent vector
+    w = random_tangent(manifold, x, generator=gen)
+    torch.testing.assert_close(((ambient - v) * w).sum(-1), torch.zeros(x.shape[:-1], dtype=x.dtype))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sphere_distance_precision(dtype):
+    sphere = Sphere(2)
+    angles = torch.tensor([0.0, 1e-7, 1e-4, 0.3, 2.0, math.pi - 1e-4, math.pi], dtype=torch.float64)
+    x = torch.tensor([1.0, 0.0, 0.0], dtype=dtype).expand(len(angles), 3)
+    y = torch.stack([angles.cos(), angles.sin(), torch.zeros_like(angles)], -1).to(dtype)
+    torch.testing.assert_close(sphere.dist(x, y).double(), angles, rtol=1e-5, atol=1e-12)
+    torch.testing.assert_close(sphere.log(x, y).norm(dim=-1).double(), angles, rtol=1e-5, atol=1e-12)
+
+
+CASES = ["identical", "1e-7 apart", "antipodal", "zero tangent"]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", CASES)
+@pytest.mark.parametrize("manifold", [Sphere(2), Sphere(3), KITCHEN, Power(KITCHEN, 2)], ids=repr)
+def test_finite_values_and_gradients(manifold, case, dtype):
+    gen = torch.Generator().manual_seed(3)
+    x = random_point(manifold, (8,), dtype=dtype, generator=gen)
+    y = {"identical": x.clone(), "1e-7 apart": manifold.exp(x, random_tangent(manifold, x, 1e-7, gen)),
+         "antipodal": manifold.proj(-x), "zero tangent": random_point(manifold, (8,), dtype, gen)}[case]
+    v = torch.zeros_like(x) if case == "zero tangent" else random_tangent(manifold, x, generator=gen)
+    x, y, v = x.requires_grad_(), y.requires_grad_(), v.requires_grad_()
+    tau = torch.full(x.shape[:-1] + (1,), 0.3, dtype=dtype, requires_grad=True)
+    outputs = [manifold.exp(x, v), manifold.log(x, y), manifold.dist(x, y), manifold.norm(x, v), manifold.proj(x),
+               manifold.proj_tangent(x, v), manifold.inner(x, v, v), *manifold.geodesic(x, y, tau)]
+    for out in outputs:
+        assert torch.isfinite(out).all()
+    weights = [torch.randn(o.shape, dtype=dtype, generator=gen) for o in outputs]
+    grads = torch.autograd.grad(sum((w * o).sum() for w, o in zip(weights, outputs)), (x, y, v, tau))
+    for g in grads:
+        assert torch.isfinite(g).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_exact_values_at_degenerate_inputs(dtype):
+    sphere = Sphere(3)
+    x = random_point(sphere, (8,), dtype, torch.Generator().manual_seed(4))
+    zero = torch.zeros_like(x)
+    torch.testing.assert_close(sphere.exp(x, zero), x)
+    torch.testing.assert_close(sphere.log(x, x), zero, atol=1e-6, rtol=0)
+    torch.testing.assert_close(sphere.dist(x, x), zero[..., 0])
+    torch.testing.assert_close(sphere.dist(x, -x), torch.full_like(zero[..., 0], math.pi))
+    torch.testing.assert_close(sphere.log(x, -x).norm(dim=-1), torch.full_like(zero[..., 0], math.pi), rtol=1e-5, atol=0)
+
+
+def test_gradients_at_zero_are_the_derivative():
+    """d Exp_x(v)/dv at v = 0 and d Log_x(y)/dy at y = x are the tangent projection I - x x^T."""
+    sphere = Sphere(2)
+    gen = torch.Generator().manual_seed(5)
+    x, w = random_point(sphere, (6,), generator=gen), torch.randn(6, 3, dtype=torch.float64, generator=gen)
+    expected = w - (w * x).sum(-1, keepdim=True) * x
+    v = torch.zeros_like(x, requires_grad=True)
+    torch.testing.assert_close(torch.autograd.grad((w * sphere.exp(x, v)).sum(), v)[0], expected)
+    y = x.clone().requires_grad_()
+    torch.testing.assert_close(torch.autograd.grad((w * sphere.log(x, y)).sum(), y)[0], expected)
+
+
+def test_frechet_mean():
+    sphere, pole = Sphere(2), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    # a ring around the pole: the mean is the pole, by symmetry
+    phi = torch.arange(7, dtype=torch.float64) * 2 * math.pi / 7
+    ring = torch.stack([0.5 * phi.cos(), 0.5 * phi.sin(), torch.ones_like(phi)], -1)
+    torch.testing.assert_close(frechet_mean(sphere, sphere.proj(ring)), pole, atol=1e-10, rtol=0)
+    # a random cluster: the Riemannian gradient vanishes and every nearby point has a larger cost
+    gen = torch.Generator().manual_seed(6)
+    cluster = sphere.exp(pole, random_tangent(sphere, pole.expand(50, 3), 0.4, gen))
+    m = frechet_mean(sphere, cluster)
+    assert sphere.log(m, cluster).mean(0).norm() < 1e-10
+    cost = (sphere.dist(m, cluster) ** 2).sum()
+    for _ in range(20):
+        nearby = sphere.exp(m, random_tangent(sphere, m, 1e-3, gen))
+        assert (sphere.dist(nearby, cluster) ** 2).sum() > cost
+    # on a Euclidean space it is the arithmetic mean; on a product it is taken factor by factor
+    points = random_point(KITCHEN, (40,), generator=gen)
+    m = frechet_mean(KITCHEN, points)
+    torch.testing.assert_close(m[:3], points[:, :3].mean(0))
+    torch.testing.assert_close(m[3:7], frechet_mean(Sphere(3), points[:, 3:7]))
+
+
+def test_flip_to_hemisphere():
+    gen = torch.Generator().manual_seed(7)
+    q, center = random_point(Sphere(3), (200,), generator=gen), random_point(Sphere(3), (), generator=gen)
+    flipped = flip_to_hemisphere(q, center)
+    assert ((flipped * center).sum(-1) >= 0).all()
+    same = (flipped == q).all(-1)
+    assert (same | (flipped == -q).all(-1)).all() and same.any() and not same.all()
+    torch.testing.assert_close(flipped[same], q[same])
+    assert (same == ((q * center).sum(-1) >= 0)).all()
+
+
+def ks_uniform(samples):
+    """Kolmogorov-Smirnov distance of samples in [0, 1] from U[0, 1]."""
+    s, _ = samples.sort()
+    n = len(s)
+    grid = torch.arange(1, n + 1, dtype=s.dtype) / n
+    return torch.maximum(grid - s, s - (grid - 1 / n)).max().item()
+
+
+def test_priors():
+    torch.manual_seed(8)
+    n = 40000
+    g = StandardGaussian(3, torch.float64).sample((n,))
+    assert g.mean(0).abs().max() < 0.03 and (torch.cov(g.T) - torch.eye(3, dtype=g.dtype)).abs().max() < 0.03
+    # uniform on S^2: by Archimedes each coordinate is uniform on [-1, 1]
+    u = UniformSphere(2, torch.float64).sample((n,))
+    torch.testing.assert_close(u.norm(dim=-1), torch.ones(n, dtype=u.dtype))
+    assert ks_uniform((u[:, 2] + 1) / 2) < 0.01
+    # uniform on the closed hemisphere of S^2: <x, c> is uniform on [0, 1]; on S^3, E<x, c> = 4 / (3 pi)
+    c2 = Sphere(2).proj(torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64))
+    h = UniformHemisphere(c2).sample((n,))
+    assert ((h * c2).sum(-1) >= 0).all() and ks_uniform((h * c2).sum(-1)) < 0.01
+    c3 = Sphere(3).proj(torch.tensor([1.0, -2.0, 0.5, 0.3], dtype=torch.float64))
+    assert abs((UniformHemisphere(c3).sample((n,)) * c3).sum(-1).mean() - 4 / (3 * math.pi)) < 0.005
+    # wrapped Gaussian: on the sphere, and its Log at the mean is N(0, scale^2) on the tangent space
+    sphere, scale = Sphere(2), 0.3
+    w = WrappedGaussian(c2, scale).sample((n,))
+    torch.testing.assert_close(w.norm(dim=-1), torch.ones(n, dtype=w.dtype))
+    tangent = sphere.log(c2.expand_as(w), w)
+    assert (tangent @ c2).abs().max() < 1e-12 and tangent.mean(0).abs().max() < 0.01
+    cov = torch.cov(tangent.T)
+    torch.testing.assert_close(cov, scale ** 2 * (torch.eye(3, dtype=cov.dtype) - torch.outer(c2, c2)), atol=0.003, rtol=0)
+    assert sphere.dist(frechet_mean(sphere, w), c2) < 0.01
+
+
+def test_make_prior():
+    torch.manual_seed(9)
+    centre = Sphere(3).proj(torch.tensor([0.2, 0.9, -0.3, 0.1], dtype=torch.float64))
+    quats = WrappedGaussian(centre, 0.2).sample((300,))
+    demos = torch.cat([torch.randn(300, 3, dtype=torch.float64), quats, torch.rand(300, 2, dtype=torch.float64)], -1)
+    for kind, expected in (("wrapped", WrappedGaussian), ("uni", UniformSphere), ("hemi", UniformHemisphere)):
+        prior = make_prior(KITCHEN, demos, sphere=kind, scale=0.5)
+        assert [type(p) for p in prior.priors] == [StandardGaussian, expected, StandardGaussian]
+        chunk = prior.sample((1000, 16))
+        assert chunk.shape == (1000, 16, 9)
+        torch.testing.assert_close(KITCHEN.proj(chunk), chunk)
+        if kind != "uni":
+            mean = prior.priors[1].mean if kind == "wrapped" else prior.priors[1].center
+            torch.testing.assert_close(mean, frechet_mean(Sphere(3), quats))
+            assert Sphere(3).dist(mean, centre) < 0.05
+        if kind == "hemi":
+            assert ((chunk[..., 3:7] @ mean) >= 0).all()
+    with pytest.raises(ValueError, match="sphere prior"):
+        make_prior(KITCHEN, demos, sphere="gauss")
+    with pytest.raises(ValueError, match="last axis of size 9"):
+        make_prior(KITCHEN, demos[:, :8])
