@@ -34,11 +34,15 @@ def as_time(tau, x):
     return tau.reshape(tau.shape + (1,) * (x.dim() - tau.dim()))
 
 
-def _norm(v, keepdim=False):
-    """Euclidean norm over the last axis, with gradient 0 (not NaN) at v = 0."""
-    sq = (v * v).sum(-1, keepdim=keepdim)
+def _sqrt(sq):
+    """sqrt with gradient 0 (not inf, hence no NaN downstream) at 0."""
     nonzero = sq > 0
     return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+def _norm(v, keepdim=False):
+    """Euclidean norm over the last axis, with gradient 0 at v = 0."""
+    return _sqrt((v * v).sum(-1, keepdim=keepdim))
 
 
 def _sin_over(x):
@@ -56,9 +60,7 @@ class Manifold:
     ambient_dim: int  # size of the last axis
 
     def norm(self, x, v):
-        sq = self.inner(x, v, v)
-        nonzero = sq > 0
-        return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+        return _sqrt(self.inner(x, v, v))
 
 
 class Euclidean(Manifold):
@@ -307,7 +309,7 @@ def make_prior(manifold, points, sphere="wrapped", scale=1.0):
 
     Euclidean factors get N(0, I). Spherical factors get, by `sphere`: "wrapped" (a wrapped Gaussian of
     the given scale centred at the Frechet mean of that factor's demonstrated points), "uni" (uniform on
-    the sphere) or "hemi" (uniform on the closed hemisphere of that mean). `points` (N, D) are the
+    the sphere) or "hemi" (uniform on the closed hemisphere of that mean). `points` (..., D) are the
     demonstrated actions; the prior of a chunk draws its Tp actions independently: sample((B, Tp))."""
     if sphere not in ("wrapped", "uni", "hemi"):
         raise ValueError(f"sphere prior must be 'wrapped', 'uni' or 'hemi', got {sphere!r}")

@@ -63,17 +63,21 @@ def test_eq_5_semigroup(flow):
         assert (gap < 1e-10) if holds else (gap > 1e-2)
 
 
+def frozen_legs(flow, head, seed):
+    """The bootstrap target of an exact network (which holds a parameter, so a graph could form)."""
+    gen = torch.Generator().manual_seed(seed)
+    a_s = random_point(flow.manifold, (16,), generator=gen)
+    s, r, t = ordered_times(16, gen)
+    net = ExactNet(flow, head)
+    net.dummy = torch.nn.Parameter(torch.ones(()))
+    return a_s, (s, r, t), net, rmfp.bootstrap_target(net, flow.manifold, head, a_s, s, r, t, None)
+
+
 @pytest.mark.parametrize("head", rmfp.HEADS)
 @pytest.mark.parametrize("flow", flows(), ids=FLOW_IDS)
 def test_eq_6_target(flow, head):
     """With the exact flow map the bootstrap target is the exact u(a_s, s, t), and it carries no graph."""
-    gen = torch.Generator().manual_seed(2)
-    M = flow.manifold
-    a_s = random_point(M, (16,), generator=gen)
-    s, r, t = ordered_times(16, gen)
-    net = ExactNet(flow, head)
-    net.dummy = torch.nn.Parameter(torch.ones(()))
-    target = rmfp.bootstrap_target(net, M, head, a_s, s, r, t, None)
+    a_s, (s, r, t), _, target = frozen_legs(flow, head, 2)
     torch.testing.assert_close(target, flow.average_velocity(a_s, s, t))
     assert not target.requires_grad
 
@@ -82,11 +86,7 @@ def test_eq_6_target(flow, head):
 @pytest.mark.parametrize("flow", flows(), ids=FLOW_IDS)
 def test_eq_7_leg1(flow, head):
     """The first leg queries (a_s, s, r) and lands on Phi_{s,r}(a_s); the second leg starts there."""
-    gen = torch.Generator().manual_seed(3)
-    a_s = random_point(flow.manifold, (16,), generator=gen)
-    s, r, t = ordered_times(16, gen)
-    net = ExactNet(flow, head)
-    rmfp.bootstrap_target(net, flow.manifold, head, a_s, s, r, t, None)
+    a_s, (s, r, t), net, _ = frozen_legs(flow, head, 3)
     (point1, s1, t1), (point2, s2, t2) = net.calls
     torch.testing.assert_close(point1, a_s)
     assert torch.equal(s1, s) and torch.equal(t1, r) and torch.equal(s2, r) and torch.equal(t2, t)
@@ -97,14 +97,9 @@ def test_eq_7_leg1(flow, head):
 @pytest.mark.parametrize("flow", flows(), ids=FLOW_IDS)
 def test_eq_8_leg2(flow, head):
     """The second leg carries a~_r to Phi_{r,t}(a~_r), which the chord target then reaches from a_s."""
-    gen = torch.Generator().manual_seed(4)
-    M = flow.manifold
-    a_s = random_point(M, (16,), generator=gen)
-    s, r, t = ordered_times(16, gen)
-    net = ExactNet(flow, head)
-    target = rmfp.bootstrap_target(net, M, head, a_s, s, r, t, None)
+    a_s, (s, r, t), net, target = frozen_legs(flow, head, 4)
     a_r = net.calls[1][0]
-    a_t = rmfp.flow_map(M, a_s, target, s, t)
+    a_t = rmfp.flow_map(flow.manifold, a_s, target, s, t)
     torch.testing.assert_close(a_t, flow.flow_map(a_r, r, t))
     torch.testing.assert_close(a_t, flow.flow_map(a_s, s, t))
 
