@@ -20,8 +20,11 @@ vectors. At the cut locus (y = -x on a sphere) Log is not unique; we return one 
 
 Priors (Sec. III-C): `StandardGaussian` on Euclidean factors, `WrappedGaussian`, `UniformSphere` and
 `UniformHemisphere` on spherical ones, `ProductPrior` to combine them and `make_prior` to build the
-paper's default from demonstrated points; `frechet_mean` and `flip_to_hemisphere` (quaternion sign).
+paper's default from demonstrated points (`sphere_means` gives the centres it uses); `frechet_mean` and
+`flip_to_hemisphere` (quaternion sign). `manifold_from_repr` rebuilds a manifold from its repr.
 """
+import ast
+
 import torch
 
 # Below this angle the ratios sin(x)/x and x/sin(x) switch to their Taylor series, whose error there
@@ -304,27 +307,63 @@ class ProductPrior:
         return torch.cat([p.sample(shape, generator, device) for p in self.priors], -1)
 
 
-def make_prior(manifold, points, sphere="wrapped", scale=1.0):
+def _factors_and_parts(manifold, points):
+    if isinstance(manifold, Product):
+        return manifold.factors, manifold.split(points)
+    return (manifold,), (points,)
+
+
+def sphere_means(manifold, points):
+    """The Frechet mean of each spherical factor's demonstrated points (..., D), in factor order."""
+    return [frechet_mean(f, x.reshape(-1, f.ambient_dim)) for f, x in zip(*_factors_and_parts(manifold, points))
+            if isinstance(f, Sphere)]
+
+
+def make_prior(manifold, points=None, sphere="wrapped", scale=1.0, means=None):
     """The prior rho_0 of Sec. III-C on one action manifold A (a factor or a Product of factors).
 
     Euclidean factors get N(0, I). Spherical factors get, by `sphere`: "wrapped" (a wrapped Gaussian of
     the given scale centred at the Frechet mean of that factor's demonstrated points), "uni" (uniform on
     the sphere) or "hemi" (uniform on the closed hemisphere of that mean). `points` (..., D) are the
-    demonstrated actions; the prior of a chunk draws its Tp actions independently: sample((B, Tp))."""
+    demonstrated actions, or `means` gives those Frechet means (as `sphere_means` returns them). The
+    prior of a chunk draws its Tp actions independently: sample((B, Tp))."""
     if sphere not in ("wrapped", "uni", "hemi"):
         raise ValueError(f"sphere prior must be 'wrapped', 'uni' or 'hemi', got {sphere!r}")
+    if means is None:
+        if points is None:
+            raise ValueError("make_prior needs the demonstrated points or their spherical means")
+        means = sphere_means(manifold, points)
     factors = manifold.factors if isinstance(manifold, Product) else (manifold,)
-    parts = manifold.split(points) if isinstance(manifold, Product) else (points,)
-    priors = []
-    for factor, x in zip(factors, parts):
+    dtype = means[0].dtype if means else (points.dtype if points is not None else torch.float32)
+    priors, means = [], list(means)
+    for factor in factors:
         if isinstance(factor, Euclidean):
-            priors.append(StandardGaussian(factor.dim, dtype=points.dtype))
+            priors.append(StandardGaussian(factor.dim, dtype=dtype))
         elif isinstance(factor, Sphere):
-            if sphere == "uni":
-                priors.append(UniformSphere(factor.dim, dtype=points.dtype))
-                continue
-            mean = frechet_mean(factor, x.reshape(-1, factor.ambient_dim))
-            priors.append(WrappedGaussian(mean, scale) if sphere == "wrapped" else UniformHemisphere(mean))
+            mean = means.pop(0)
+            if sphere == "wrapped":
+                priors.append(WrappedGaussian(mean, scale))
+            elif sphere == "hemi":
+                priors.append(UniformHemisphere(mean))
+            else:
+                priors.append(UniformSphere(factor.dim, dtype))
         else:
             raise TypeError(f"make_prior has no prior for the factor {factor!r}")
     return priors[0] if len(priors) == 1 else ProductPrior(*priors)
+
+
+def manifold_from_repr(text):
+    """Rebuild a manifold from its repr, e.g. 'Product(Euclidean(3), Sphere(3), Euclidean(2))'."""
+    classes = {c.__name__: c for c in (Euclidean, Sphere, Product, Power)}
+
+    def build(node):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in classes and not node.keywords:
+            return classes[node.func.id](*map(build, node.args))
+        if isinstance(node, ast.Constant) and isinstance(node.value, int):
+            return node.value
+        raise ValueError(f"not a manifold description: {text!r}")
+
+    try:
+        return build(ast.parse(text, mode="eval").body)
+    except SyntaxError:
+        raise ValueError(f"not a manifold description: {text!r}") from None

@@ -1,0 +1,79 @@
+"""Command lines generated from dataclasses: one flag per field, its help the docstring under the field.
+
+    @dataclass
+    class Args:
+        epochs: int = 10
+        '''passes over the demonstrations'''
+
+`parse(Args, argv)` accepts --epochs N. A field whose type is itself a dataclass contributes its own
+fields as flags of the same level. bool fields become --flag / --no-flag, tuple fields take several values.
+"""
+import argparse
+import ast
+import dataclasses
+import inspect
+import textwrap
+import typing
+
+
+def field_docs(cls):
+    """{field name: the docstring written under it} from the source of a dataclass."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body, docs = tree.body[0].body, {}
+    for node, after in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _add_fields(parser, cls):
+    docs, hints = field_docs(cls), typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        kind, default = hints[f.name], f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if dataclasses.is_dataclass(kind):
+            _add_fields(parser.add_argument_group(f.name), kind)
+            continue
+        flag, doc = "--" + f.name.replace("_", "-"), docs.get(f.name, "")
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=doc)
+        elif typing.get_origin(kind) is tuple:
+            parser.add_argument(flag, type=typing.get_args(kind)[0], nargs="+", default=default,
+                                metavar=f.name.upper(), help=f"{doc} (default: {' '.join(map(str, default))})")
+        else:
+            parser.add_argument(flag, type=kind, default=default, metavar=f.name.upper(),
+                                help=f"{doc} (default: {default})")
+
+
+def _build(cls, values):
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        if dataclasses.is_dataclass(kind):
+            kwargs[f.name] = _build(kind, values)
+        else:
+            value = values[f.name]
+            kwargs[f.name] = tuple(value) if typing.get_origin(kind) is tuple else value
+    return cls(**kwargs)
+
+
+def parse(cls, argv=None, description=None):
+    """Parse argv (sys.argv[1:] when None) into an instance of the dataclass cls."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_fields(parser, cls)
+    return _build(cls, vars(parser.parse_args(argv)))
+
+
+def from_dict(cls, data):
+    """Rebuild a (nested) dataclass from dataclasses.asdict output, e.g. the config in a checkpoint."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in data:
+            kind, value = hints[f.name], data[f.name]
+            if dataclasses.is_dataclass(kind):
+                value = from_dict(kind, value)
+            elif typing.get_origin(kind) is tuple:
+                value = tuple(value)
+            kwargs[f.name] = value
+    return cls(**kwargs)

@@ -1,0 +1,17 @@
+"""Benchmarks, one small file each. A task module offers:
+
+    ACTION_MANIFOLD, To, Tp, Ta       the action manifold A and the observation/prediction/action horizons
+    training_data(args) -> (obs (N, To, obs_dim), chunks (N, Tp, D))   every training window, numpy
+    evaluate(policy, args) -> dict    closed-loop scores of policy(obs (B, To, obs_dim)) -> (B, Tp, D)
+
+`load(task)` imports the module of a --task name, so that one benchmark's simulator is not needed by another.
+"""
+import importlib
+
+TASKS = ("lasa",)
+
+
+def load(task):
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    return importlib.import_module(f"envs.{task}")

@@ -1,0 +1,104 @@
+"""Evaluate a trained policy: python eval.py [--ckpt PATH] --nfe 1 [2 5 10] [--json PATH] [--figure PATH].
+
+Rebuilds the policy from the checkpoint alone (the newest runs/*/ckpt.pt by default), rolls it out on
+its task with each NFE budget, prints the scores in the layout of the paper's table for the task,
+writes them as JSON and saves a picture of the rollouts (for LASA the paper's Fig. 1).
+"""
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+import types
+
+import torch
+from tqdm import tqdm
+
+import cli
+import envs
+from policy import PAPER_NAMES, load_checkpoint, policy_from_checkpoint
+
+
+@dataclasses.dataclass
+class Args:
+    ckpt: str = ""
+    """checkpoint file; default: the newest runs/*/ckpt.pt"""
+    nfe: tuple[int, ...] = (1,)
+    """NFE budgets to evaluate"""
+    json: str = ""
+    """where to write the scores; default: eval.json beside the checkpoint"""
+    figure: str = ""
+    """where to save the picture; default: eval.png beside the checkpoint"""
+    seed: int = 0
+    """seed of the prior samples drawn during the rollouts"""
+    raw: bool = False
+    """evaluate the raw weights instead of their exponential moving average"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+
+
+def newest_checkpoint():
+    found = sorted(pathlib.Path("runs").glob("*/ckpt.pt"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise FileNotFoundError("no checkpoint under runs/; train one with python train.py --task lasa, or pass --ckpt")
+    return found[-1]
+
+
+def table(name, results):
+    """One row in the layout of Table I: DTW and Jerk per NFE."""
+    head = "Method    " + "".join(f"| NFE {r['nfe']:<2}          " for r in results)
+    sub = "          " + "| DTW     Jerk    " * len(results)
+    row = f"{name:<10}" + "".join(f"| {r['dtw']:.4f}  {r['jerk']:<7.1f} " for r in results)
+    return "\n".join([head, sub, row])
+
+
+def save_figure(task, results, path, title):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(3.2 * len(results), 3.4))
+    for i, r in enumerate(results):
+        ax = fig.add_subplot(1, len(results), i + 1, projection="3d")
+        task.draw(ax, r["demos"], r["paths"], f"{title}, NFE {r['nfe']}: DTW {r['dtw']:.3f}, Jerk {r['jerk']:.1f}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def main(argv=None):
+    args = cli.parse(Args, argv, description=__doc__)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    ckpt_path = pathlib.Path(args.ckpt) if args.ckpt else newest_checkpoint()
+    checkpoint = load_checkpoint(ckpt_path)
+    config = checkpoint["config"]
+    policy = policy_from_checkpoint(checkpoint, ema=not args.raw)
+    task = envs.load(config["task"])
+    task_args = types.SimpleNamespace(**config)  # what the task's evaluate() reads, e.g. .shape
+    results = []
+    for nfe in tqdm(args.nfe, desc="rollouts per NFE", leave=False):
+        generator = torch.Generator().manual_seed(args.seed)
+        start = time.time()
+        scores = task.evaluate(lambda obs: policy(obs, nfe, generator), task_args)
+        results.append({"nfe": nfe, **scores, "seconds": time.time() - start})
+    name = PAPER_NAMES.get(config["method"], config["method"])
+    print(f"{ckpt_path} ({config['task']} {config.get('shape', '')}, step {checkpoint['step']})")
+    print(table(name, results))
+
+    json_path = pathlib.Path(args.json) if args.json else ckpt_path.with_name("eval.json")
+    plain = [{k: v for k, v in r.items() if k not in ("paths", "demos")} for r in results]
+    json_path.write_text(json.dumps({"checkpoint": str(ckpt_path), "step": checkpoint["step"], "config": config,
+                                     "ema": not args.raw, "results": plain}, indent=2))
+    figure_path = pathlib.Path(args.figure) if args.figure else ckpt_path.with_name("eval.png")
+    if hasattr(task, "draw"):
+        save_figure(task, results, figure_path, name)
+    print(f"scores: {json_path}; picture: {figure_path}")
+    return plain
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as error:  # bad input: one clear line, no traceback
+        sys.exit(f"error: {error}")

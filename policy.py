@@ -1,0 +1,126 @@
+"""A trained policy and its checkpoint: train.py writes it; eval.py, the benchmarks and the robot read it.
+
+    policy(o, nfe) -> chunk:  o (B, To, obs_dim) the observation stack  ->  (B, Tp, D) on A^Tp
+    normalise o with the training statistics, encode it once, draw a_0 ~ rho_0 on A^Tp and run the
+    method's sampler with `nfe` network evaluations.
+
+A checkpoint is one torch file of plain tensors, numbers and strings (loadable with weights_only=True):
+the whole training config, model and EMA weights, optimizer and schedule state, step, RNG state, the
+normaliser statistics, the action manifold (as its repr), the prior (kind, scale, spherical means) and
+the network's constructor arguments; `policy_from_checkpoint` rebuilds the policy from it alone.
+It is written atomically: to a temporary file in the same folder, then renamed over the old one.
+
+Exports: METHODS, PAPER_NAMES, make_method, Normalizer, Policy, save_checkpoint, load_checkpoint, policy_from_checkpoint.
+"""
+import os
+import pathlib
+import tempfile
+
+import numpy as np
+import torch
+
+import rfmp
+import rmfp
+from manifolds import Power, make_prior, manifold_from_repr
+from nets import PolicyNet, StateEncoder
+
+FORMAT = "rmfp-checkpoint-v1"
+
+METHODS = {  # name -> constructor(chunk manifold, lambda_anchor, lambda_semi)
+    "rfmp": lambda M, lambda_anchor, lambda_semi: rfmp.RFMP(M),
+    "rmfp-v": lambda M, lambda_anchor, lambda_semi: rmfp.RMFP(M, "v", lambda_anchor, lambda_semi),
+    "rmfp-x1": lambda M, lambda_anchor, lambda_semi: rmfp.RMFP(M, "x1", lambda_anchor, lambda_semi),
+}
+
+PAPER_NAMES = {"rfmp": "RFM", "rmfp-v": "RMF-v", "rmfp-x1": "RMF-x1"}  # as the paper's tables print them
+
+
+def make_method(name, chunk_manifold, lambda_anchor=1.0, lambda_semi=1.0):
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; choose one of {', '.join(METHODS)}")
+    return METHODS[name](chunk_manifold, lambda_anchor, lambda_semi)
+
+
+class Normalizer:
+    """z-scores per observation coordinate, with the statistics of the training observations."""
+
+    def __init__(self, mean, std):
+        self.mean, self.std = mean, std
+
+    @classmethod
+    def fit(cls, obs):
+        flat = obs.reshape(-1, obs.shape[-1])
+        return cls(flat.mean(0), flat.std(0).clamp_min(1e-6))
+
+    def __call__(self, obs):
+        return (obs - self.mean) / self.std
+
+    def state_dict(self):
+        return {"mean": self.mean, "std": self.std}
+
+
+class Policy:
+    """A network, its method and prior, and the observation normaliser: observations in, chunks out."""
+
+    def __init__(self, net, method, prior, normalizer, horizon):
+        self.net, self.method, self.prior, self.normalizer, self.horizon = net.eval(), method, prior, normalizer, horizon
+
+    @torch.inference_mode()
+    def __call__(self, obs, nfe=1, generator=None):
+        """obs (B, To, obs_dim), numpy or torch -> chunk (B, Tp, D) of the same kind."""
+        as_numpy = isinstance(obs, np.ndarray)
+        o = torch.as_tensor(obs, dtype=self.normalizer.mean.dtype)
+        cond = self.net.encode(self.normalizer(o))
+        a0 = self.prior.sample((o.shape[0], self.horizon), generator=generator)
+        chunk = self.method.sample(self.net, a0, cond, nfe)
+        return chunk.double().numpy() if as_numpy else chunk
+
+
+def save_checkpoint(path, checkpoint):
+    """torch.save to a temporary file beside `path`, flushed to disk, then renamed onto `path`."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save({"format": FORMAT, **checkpoint}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path):
+    """The checkpoint dict at `path`, or a clear error for a missing, truncated or foreign file."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise ValueError(f"{path} is not a readable checkpoint (truncated or not a torch file): {error}") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
+        raise ValueError(f"{path} is not an RMFP checkpoint (expected format {FORMAT!r})")
+    return checkpoint
+
+
+def build_net(spec):
+    """The PolicyNet described by a checkpoint's 'net' entry."""
+    spec = dict(spec)
+    encoder = StateEncoder(spec.pop("obs_dim"), spec.pop("obs_horizon"))
+    return PolicyNet(spec.pop("action_dim"), encoder, spec.pop("n_times"), **spec)
+
+
+def policy_from_checkpoint(checkpoint, ema=True):
+    """Rebuild the policy (with the EMA weights unless ema=False) from a checkpoint dict alone."""
+    config = checkpoint["config"]
+    action_manifold = manifold_from_repr(checkpoint["manifold"])
+    horizon = checkpoint["horizons"]["prediction"]
+    method = make_method(config["method"], Power(action_manifold, horizon), config["lambda_anchor"], config["lambda_semi"])
+    net = build_net(checkpoint["net"])
+    net.load_state_dict(checkpoint["ema" if ema else "model"])
+    prior_spec = checkpoint["prior"]
+    prior = make_prior(action_manifold, sphere=prior_spec["sphere"], scale=prior_spec["scale"], means=prior_spec["means"])
+    return Policy(net, method, prior, Normalizer(**checkpoint["normalizer"]), horizon)
