@@ -7,11 +7,13 @@
 
 `parse(Args, argv)` accepts --epochs N. A field whose type is itself a dataclass contributes its own
 fields as flags of the same level. bool fields become --flag / --no-flag, tuple fields take several values.
+`run(main)` runs a script's main and turns bad input into one clear line instead of a traceback.
 """
 import argparse
 import ast
 import dataclasses
 import inspect
+import sys
 import textwrap
 import typing
 
@@ -77,3 +79,11 @@ def from_dict(cls, data):
                 value = tuple(value)
             kwargs[f.name] = value
     return cls(**kwargs)
+
+
+def run(main):
+    """Call main(); a ValueError or FileNotFoundError (bad input) ends the program with one clear line."""
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as error:
+        sys.exit(f"error: {error}")

@@ -7,7 +7,6 @@ writes them as JSON and saves a picture of the rollouts (for LASA the paper's Fi
 import dataclasses
 import json
 import pathlib
-import sys
 import time
 import types
 
@@ -98,7 +97,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileNotFoundError) as error:  # bad input: one clear line, no traceback
-        sys.exit(f"error: {error}")
+    cli.run(main)

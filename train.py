@@ -138,7 +138,7 @@ def main(argv=None):
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["rng"])
         step = state["step"]
-    elif path.exists() and not args.resume:
+    elif path.exists():
         print(f"overwriting the run in {folder} (pass --resume to continue it)", file=sys.stderr)
 
     def checkpoint():
@@ -178,7 +178,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileNotFoundError) as error:  # bad input: one clear line, no traceback
-        sys.exit(f"error: {error}")
+    cli.run(main)

@@ -46,7 +46,7 @@ class Args:
     seed: int = 0
     """seed of every run"""
     epochs: int = 0
-    """epochs per run (0: train.py's default, or a seventh of it with --quick)"""
+    """epochs per run (0: train.py's default, or a sixth of it with --quick)"""
     quick: bool = False
     """a short budget per run, for a rough table in under 30 minutes on 2 cores"""
     jobs: int = 0
@@ -85,12 +85,13 @@ def summarise(runs, methods):
 
 
 def format_table(table):
-    lines = ["Method    " + "".join(f"| NFE {n:<2}                       " for n in NFES),
-             "          " + "| DTW    (paper)  Jerk   (paper) " * len(NFES)]
+    cell = "| {:<6} {:<8} {:>5} {:<7}"
+    lines = ["Method    " + "".join(f"| NFE {n:<25}" for n in NFES),
+             "          " + "".join(cell.format("DTW", "(paper)", "Jerk", "(paper)") for _ in NFES)]
     for method, row in table.items():
         paper = PAPER.get(method, [(float("nan"), float("nan"))] * len(NFES))
         lines.append(f"{PAPER_NAMES.get(method, method):<10}" + "".join(
-            f"| {d:.3f}  ({pd:.3f})  {j:<6.0f} ({pj:<4.0f}) " for (d, j), (pd, pj) in zip(row, paper)))
+            cell.format(f"{d:.3f}", f"({pd:.3f})", f"{j:.0f}", f"({pj:.0f})") for (d, j), (pd, pj) in zip(row, paper)))
     return "\n".join(lines)
 
 
@@ -118,7 +119,7 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     split = argv.index("--") if "--" in argv else len(argv)
     args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
-    epochs = args.epochs or (max(1, default_epochs() // 7) if args.quick else default_epochs())
+    epochs = args.epochs or (max(1, default_epochs() // 6) if args.quick else default_epochs())
     if args.quick and "--warmup-steps" not in extra:
         extra = [*extra, "--warmup-steps", "100"]  # the paper's 500 would outlast a quick run
     out = ROOT / args.out
@@ -143,4 +144,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)
