@@ -13,6 +13,7 @@ Every manifold provides, in closed form:
     inner(x, u, v), norm(x, v), dist(x, y)     the (product) metric; they reduce the point axes
     geodesic(x0, x1, tau)    (gamma(tau), gamma'(tau)) with gamma(tau) = Exp_x0(tau Log_x0(x1)):
                              gamma(0) = x0 and gamma(1) = x1, as the conditional path of the paper.
+    transport(x, y, v)       parallel transport of v in T_xM to T_yM along the geodesic from x to y
 
 `tau` is a float or a tensor that broadcasts against x0[..., :1]; `as_time` reshapes a batch of times.
 Values and gradients stay finite for coincident, nearby and antipodal points and for zero tangent
@@ -98,6 +99,9 @@ class Euclidean(Manifold):
         point = x0 + tau * velocity
         return point, velocity.expand_as(point)
 
+    def transport(self, x, y, v):
+        return v
+
 
 class Sphere(Manifold):
     """The unit sphere S^n in R^(n+1) with the metric induced by the ambient space."""
@@ -147,6 +151,11 @@ class Sphere(Manifold):
         velocity = torch.cos(tau * theta) * v - theta * torch.sin(tau * theta) * x0
         return point, velocity
 
+    def transport(self, x, y, v):
+        # along the minimal geodesic from x to y; undefined for y = -x, where 1 + <x, y> = 0
+        denominator = (1 + (x * y).sum(-1, keepdim=True)).clamp_min(torch.finfo(v.dtype).eps)
+        return v - (y * v).sum(-1, keepdim=True) / denominator * (x + y)
+
 
 class Product(Manifold):
     """M_1 x ... x M_k, the factors' coordinates side by side on the last axis; the product metric."""
@@ -193,6 +202,9 @@ class Product(Manifold):
         pairs = [f.geodesic(p0, p1, tau) for f, p0, p1 in zip(self.factors, self.split(x0), self.split(x1))]
         return torch.cat([p for p, _ in pairs], -1), torch.cat([v for _, v in pairs], -1)
 
+    def transport(self, x, y, v):
+        return self._map("transport", x, y, v)
+
 
 class Power(Manifold):
     """A^n over points (..., n, D): n copies of A under the product metric, e.g. the chunk manifold A^Tp.
@@ -226,6 +238,9 @@ class Power(Manifold):
 
     def geodesic(self, x0, x1, tau):
         return self.factor.geodesic(x0, x1, tau)
+
+    def transport(self, x, y, v):
+        return self.factor.transport(x, y, v)
 
 
 def frechet_mean(manifold, points, steps=200, tol=1e-10):
@@ -330,23 +345,20 @@ def make_prior(manifold, points=None, sphere="wrapped", scale=1.0, means=None):
     if sphere not in ("wrapped", "uni", "hemi"):
         raise ValueError(f"sphere prior must be 'wrapped', 'uni' or 'hemi', got {sphere!r}")
     if means is None:
-        if points is None:
+        if points is None and sphere != "uni":
             raise ValueError("make_prior needs the demonstrated points or their spherical means")
-        means = sphere_means(manifold, points)
+        means = sphere_means(manifold, points) if points is not None else []
     factors = manifold.factors if isinstance(manifold, Product) else (manifold,)
     dtype = means[0].dtype if means else (points.dtype if points is not None else torch.float32)
     priors, means = [], list(means)
     for factor in factors:
         if isinstance(factor, Euclidean):
             priors.append(StandardGaussian(factor.dim, dtype=dtype))
+        elif isinstance(factor, Sphere) and sphere == "uni":
+            priors.append(UniformSphere(factor.dim, dtype))
         elif isinstance(factor, Sphere):
             mean = means.pop(0)
-            if sphere == "wrapped":
-                priors.append(WrappedGaussian(mean, scale))
-            elif sphere == "hemi":
-                priors.append(UniformHemisphere(mean))
-            else:
-                priors.append(UniformSphere(factor.dim, dtype))
+            priors.append(WrappedGaussian(mean, scale) if sphere == "wrapped" else UniformHemisphere(mean))
         else:
             raise TypeError(f"make_prior has no prior for the factor {factor!r}")
     return priors[0] if len(priors) == 1 else ProductPrior(*priors)

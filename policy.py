@@ -1,7 +1,8 @@
 """A trained policy and its checkpoint: train.py writes it; eval.py, the benchmarks and the robot read it.
 
     policy(o, nfe) -> chunk:  o (B, To, obs_dim) the observation stack  ->  (B, Tp, D) on A^Tp
-    normalise o with the training statistics, encode it once, draw a_0 ~ rho_0 on A^Tp and run the
+    normalise o with the training statistics, encode it once, draw the sampler's start (a_0 ~ rho_0 on
+    A^Tp for the flows, the forward process's terminal law for the diffusion methods) and run the
     method's sampler with `nfe` network evaluations.
 
 A checkpoint is one torch file of plain tensors, numbers and strings (loadable with weights_only=True):
@@ -19,6 +20,7 @@ import tempfile
 import numpy as np
 import torch
 
+import rdp
 import rfmp
 import rmfp
 from manifolds import Power, make_prior, manifold_from_repr
@@ -26,19 +28,24 @@ from nets import PolicyNet, StateEncoder
 
 FORMAT = "rmfp-checkpoint-v1"
 
-METHODS = {  # name -> constructor(chunk manifold, lambda_anchor, lambda_semi)
-    "rfmp": lambda M, lambda_anchor, lambda_semi: rfmp.RFMP(M),
-    "rmfp-v": lambda M, lambda_anchor, lambda_semi: rmfp.RMFP(M, "v", lambda_anchor, lambda_semi),
-    "rmfp-x1": lambda M, lambda_anchor, lambda_semi: rmfp.RMFP(M, "x1", lambda_anchor, lambda_semi),
+METHODS = {  # name -> constructor(chunk manifold, lambda_anchor, lambda_semi, spherical centres)
+    "rfmp": lambda M, lambda_anchor, lambda_semi, centers: rfmp.RFMP(M),
+    "rmfp-v": lambda M, lambda_anchor, lambda_semi, centers: rmfp.RMFP(M, "v", lambda_anchor, lambda_semi),
+    "rmfp-x1": lambda M, lambda_anchor, lambda_semi, centers: rmfp.RMFP(M, "x1", lambda_anchor, lambda_semi),
+    "rdp-eps": lambda M, lambda_anchor, lambda_semi, centers: rdp.RDP(M, "eps", centers),
+    "rdp-x": lambda M, lambda_anchor, lambda_semi, centers: rdp.RDP(M, "x", centers),
+    "dp": lambda M, lambda_anchor, lambda_semi, centers: rdp.DP(M),
 }
 
-PAPER_NAMES = {"rfmp": "RFM", "rmfp-v": "RMF-v", "rmfp-x1": "RMF-x1"}  # as the paper's tables print them
+PAPER_NAMES = {"rfmp": "RFM", "rmfp-v": "RMF-v", "rmfp-x1": "RMF-x1", "rdp-eps": "RDP-eps", "rdp-x": "RDP-x",
+               "dp": "DP"}  # as the paper's tables print them
 
 
-def make_method(name, chunk_manifold, lambda_anchor=1.0, lambda_semi=1.0):
+def make_method(name, chunk_manifold, lambda_anchor=1.0, lambda_semi=1.0, centers=()):
+    """A method by name; `centers` are the Frechet means of the spherical factors (sphere_means)."""
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; choose one of {', '.join(METHODS)}")
-    return METHODS[name](chunk_manifold, lambda_anchor, lambda_semi)
+    return METHODS[name](chunk_manifold, lambda_anchor, lambda_semi, centers)
 
 
 class Normalizer:
@@ -71,7 +78,7 @@ class Policy:
         as_numpy = isinstance(obs, np.ndarray)
         o = torch.as_tensor(obs, dtype=self.normalizer.mean.dtype)
         cond = self.net.encode(self.normalizer(o))
-        a0 = self.prior.sample((o.shape[0], self.horizon), generator=generator)
+        a0 = self.method.initial_point(self.prior, (o.shape[0], self.horizon), generator)
         chunk = self.method.sample(self.net, a0, cond, nfe)
         return chunk.double().numpy() if as_numpy else chunk
 
@@ -118,9 +125,10 @@ def policy_from_checkpoint(checkpoint, ema=True):
     config = checkpoint["config"]
     action_manifold = manifold_from_repr(checkpoint["manifold"])
     horizon = checkpoint["horizons"]["prediction"]
-    method = make_method(config["method"], Power(action_manifold, horizon), config["lambda_anchor"], config["lambda_semi"])
+    prior_spec = checkpoint["prior"]
+    method = make_method(config["method"], Power(action_manifold, horizon), config["lambda_anchor"],
+                         config["lambda_semi"], prior_spec["means"])
     net = build_net(checkpoint["net"])
     net.load_state_dict(checkpoint["ema" if ema else "model"])
-    prior_spec = checkpoint["prior"]
     prior = make_prior(action_manifold, sphere=prior_spec["sphere"], scale=prior_spec["scale"], means=prior_spec["means"])
     return Policy(net, method, prior, Normalizer(**checkpoint["normalizer"]), horizon)

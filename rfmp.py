@@ -38,7 +38,7 @@ def sample(net, manifold, a0, cond, nfe):
 
 
 class RFMP:
-    """The method interface shared by every method module: n_times, loss(...), sample(...)."""
+    """The method interface shared by every method module: n_times, loss(...), initial_point(...), sample(...)."""
 
     n_times = 1
 
@@ -49,6 +49,10 @@ class RFMP:
         """One training loss on a batch: a0 ~ rho_0 and a1 demonstrated chunks (B, Tp, D), cond (B, C)."""
         loss = rcfm_loss(net, self.manifold, a0, a1, cond)
         return loss, {"rcfm": loss.detach()}
+
+    def initial_point(self, prior, shape, generator=None):
+        """a_0 ~ rho_0 for a batch of chunks: shape = (B, Tp)."""
+        return prior.sample(shape, generator)
 
     def sample(self, net, a0, cond, nfe):
         return sample(net, self.manifold, a0, cond, nfe)

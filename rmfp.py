@@ -102,7 +102,7 @@ def sample(net, manifold, head, a0, cond, nfe):
 
 
 class RMFP:
-    """The method interface (as rfmp.RFMP): n_times = 2, loss = Algorithm 1, sample = K jumps."""
+    """The method interface (as rfmp.RFMP): n_times = 2, loss = Algorithm 1, a_0 from the prior, K-jump sampling."""
 
     n_times = 2
 
@@ -134,6 +134,10 @@ class RMFP:
         semi = semigroup_loss(M, a_s, u_theta(net, M, head, a_s, s, t, cond), target, r, self.eps)
         loss = total_loss(anchor, semi, self.lambda_anchor, self.lambda_semi)
         return loss, {"anchor": anchor.detach(), "semi": semi.detach()}
+
+    def initial_point(self, prior, shape, generator=None):
+        """a_0 ~ rho_0 for a batch of chunks: shape = (B, Tp)."""
+        return prior.sample(shape, generator)
 
     def sample(self, net, a0, cond, nfe):
         return sample(net, self.manifold, self.head, a0, cond, nfe)

@@ -6,7 +6,8 @@ Trains rfmp, rmfp-v and rmfp-x1 on each of the ten characters with train.py (see
 table resumes where it stopped: finished runs are kept, unfinished ones continue from their
 checkpoint), evaluates every run with eval.py, and prints the median over characters of each run's
 median over starts, beside the paper's numbers. Runs go to parallel processes of one torch thread each.
-Writes table.json and nfe_sweep.png to the output folder. --quick trains each run for a fraction of the
+Writes table.json and nfe_sweep.png to the output folder. The diffusion baselines are optional arms:
+--methods rfmp rmfp-v rmfp-x1 rdp-eps rdp-x (and dp); the paper's Table I has no row for them. --quick trains each run for a fraction of the
 default budget (a rough table in under 30 minutes on 2 cores); extra options after -- go to train.py.
 """
 import concurrent.futures

@@ -228,3 +228,19 @@ def test_make_prior():
         make_prior(KITCHEN, demos, sphere="gauss")
     with pytest.raises(ValueError, match="last axis of size 9"):
         make_prior(KITCHEN, demos[:, :8])
+
+
+@pytest.mark.parametrize("manifold", MANIFOLDS, ids=IDS)
+def test_parallel_transport(manifold):
+    """Along the geodesic from x to y: the velocity at x goes to the velocity at y, the metric is kept, and
+    transporting back returns the vector."""
+    gen = torch.Generator().manual_seed(10)
+    x, y = random_point(manifold, (32,), generator=gen), random_point(manifold, (32,), generator=gen)
+    u, w = random_tangent(manifold, x, generator=gen), random_tangent(manifold, x, generator=gen)
+    extra = (1,) * (x.dim() - 1)
+    start, end = (manifold.geodesic(x, y, torch.full(extra, tau, dtype=x.dtype))[1] for tau in (0.0, 1.0))
+    torch.testing.assert_close(manifold.transport(x, y, start), end)
+    tu, tw = manifold.transport(x, y, u), manifold.transport(x, y, w)
+    torch.testing.assert_close(manifold.proj_tangent(y, tu), tu)
+    torch.testing.assert_close(manifold.inner(y, tu, tw), manifold.inner(x, u, w))
+    torch.testing.assert_close(manifold.transport(y, x, tu), u)

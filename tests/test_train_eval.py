@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -124,3 +125,15 @@ def test_lasa_table_benchmark_runs_end_to_end(tmp_path):
                 "--epochs", "1", "--", *TINY[4:], "--max-steps", "3")
     rows = [text.split("Table I")[1].splitlines()[1:] for text in (result.stdout, again.stdout)]
     assert rows[0] == rows[1] and ckpt.stat().st_mtime_ns == written
+
+
+@pytest.mark.parametrize("method", ["rdp-eps", "rdp-x", "dp"])
+def test_diffusion_methods_train_and_evaluate_by_name(tmp_path, method):
+    import eval as evaluate  # the script, in process
+
+    ckpt = train.main([*TINY, "--method", method, "--epochs", "1", "--max-steps", "3", "--out", str(tmp_path)])
+    results = evaluate.main(["--ckpt", str(ckpt), "--nfe", "1", "2", "--threads", "1"])
+    assert [r["nfe"] for r in results] == [1, 2] and all(r["dtw"] > 0 for r in results)
+    state = policy.load_checkpoint(ckpt)
+    chunk = policy.policy_from_checkpoint(state)(np.zeros((3, 2, 3)) + [0.0, 0.0, 1.0], nfe=2)
+    assert np.abs(np.linalg.norm(chunk, axis=-1) - 1).max() < 1e-5  # on S^2 (DP's by projection)
