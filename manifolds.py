@@ -40,6 +40,8 @@ def as_time(tau, x):
 
 def _sqrt(sq):
     """sqrt with gradient 0 (not inf, hence no NaN downstream) at 0."""
+    if not sq.requires_grad:  # no gradient to guard (inference, frozen legs): the same values in one op
+        return torch.sqrt(sq)
     nonzero = sq > 0
     return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), torch.zeros_like(sq))
 
@@ -51,6 +53,8 @@ def _norm(v, keepdim=False):
 
 def _sin_over(x):
     """sin(x) / x, equal to 1 at x = 0."""
+    if not x.requires_grad:  # torch.sinc is accurate in value; its gradient near 0 is not, hence the series
+        return torch.sinc(x / torch.pi)
     small = x < _SMALL_ANGLE
     safe = torch.where(small, torch.ones_like(x), x)
     x2 = x * x

@@ -82,6 +82,12 @@ class Policy:
         chunk = self.method.sample(self.net, a0, cond, nfe)
         return chunk.double().numpy() if as_numpy else chunk
 
+    def compile(self, **options):
+        """Put the network under torch.compile, for deployment: the first calls pay the compilation (tens of
+        seconds on CPU), later ones run faster; benchmarks/latency.py --compile measures by how much."""
+        self.net = torch.compile(self.net, **options)
+        return self
+
 
 def save_checkpoint(path, checkpoint):
     """torch.save to a temporary file beside `path`, flushed to disk, then renamed onto `path`."""

@@ -87,11 +87,11 @@ class RDP:
         o = self.origin.to(a1.dtype).expand_as(a1)
         return self.manifold.exp(o, self._coefficients(k, a1)[0] * self.manifold.log(o, a1))
 
-    def forward_process(self, a1, k, xi=None):
-        """a_k = Exp_{m_k}(sqrt(1 - abar_k) xi) for clean chunks a1 (B, Tp, D) at levels k (B,); returns (a_k, m_k)."""
+    def forward_process(self, a1, k, noise=None):
+        """a_k = Exp_{m_k}(sqrt(1 - abar_k) xi) for clean chunks a1 (B, Tp, D) at levels k (B,), with xi the
+        ambient Gaussian `noise` projected onto T_{m_k}M; returns (a_k, m_k)."""
         m = self.mean(a1, k)
-        if xi is None:
-            xi = self.manifold.proj_tangent(m, torch.randn_like(a1))
+        xi = self.manifold.proj_tangent(m, torch.randn_like(a1) if noise is None else noise)
         return self.manifold.exp(m, self._coefficients(k, a1)[1] * xi), m
 
     def estimate_clean(self, net, a_k, k, cond):
@@ -104,11 +104,15 @@ class RDP:
         o = self.origin.to(a_k.dtype).expand_as(a_k)
         return self.manifold.exp(o, self.manifold.log(o, m_hat) / root_abar)
 
-    def loss(self, net, a0, a1, cond):
-        """Denoising loss at a uniform level; a0 is unused (the forward process draws its own noise)."""
-        M = self.manifold
-        k = torch.randint(0, T, (a1.shape[0],), device=a1.device)
-        a_k, m_k = self.forward_process(a1, k)
+    def draw(self, shape, dtype=torch.float32, device=None):
+        """The random draws of one loss for chunks of `shape`: a uniform level and ambient Gaussian noise."""
+        return {"k": torch.randint(0, T, shape[:1], device=device), "noise": torch.randn(shape, dtype=dtype, device=device)}
+
+    def loss(self, net, a0, a1, cond, draws=None):
+        """Denoising loss at a uniform level; a0 is unused (the forward process brings its own noise)."""
+        M, d = self.manifold, draws if draws is not None else self.draw(a1.shape, a1.dtype, a1.device)
+        k = d["k"]
+        a_k, m_k = self.forward_process(a1, k, d["noise"])
         h = net(a_k, (k.to(a1.dtype) / T,), cond)
         if self.head == "x":
             residual = M.log(a1, M.proj(h))
@@ -145,11 +149,15 @@ class DP:
         self.manifold = manifold
         self.abar = alphas_cumprod()
 
-    def loss(self, net, a0, a1, cond):
+    def draw(self, shape, dtype=torch.float32, device=None):
+        """The random draws of one loss for chunks of `shape`: a uniform level and eps ~ N(0, I)."""
+        return {"k": torch.randint(0, T, shape[:1], device=device), "noise": torch.randn(shape, dtype=dtype, device=device)}
+
+    def loss(self, net, a0, a1, cond, draws=None):
         """||eps_theta(x_k, k) - eps||^2 at a uniform level k; a0 is unused."""
-        k = torch.randint(0, T, (a1.shape[0],), device=a1.device)
+        d = draws if draws is not None else self.draw(a1.shape, a1.dtype, a1.device)
+        k, eps = d["k"], d["noise"]
         abar = as_time(self.abar[k].to(a1.dtype), a1)
-        eps = torch.randn_like(a1)
         x = abar.sqrt() * a1 + (1 - abar).sqrt() * eps
         loss = ((net(x, (k.to(a1.dtype) / T,), cond) - eps) ** 2).sum((-2, -1)).mean()
         return loss, {"eps": loss.detach()}

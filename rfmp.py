@@ -38,16 +38,22 @@ def sample(net, manifold, a0, cond, nfe):
 
 
 class RFMP:
-    """The method interface shared by every method module: n_times, loss(...), initial_point(...), sample(...)."""
+    """The method interface shared by every method module: n_times, draw(shape) of the random draws of one
+    loss, loss(net, a0, a1, cond, draws), initial_point(prior, shape) and sample(net, a0, cond, nfe)."""
 
     n_times = 1
 
     def __init__(self, manifold):
         self.manifold = manifold
 
-    def loss(self, net, a0, a1, cond):
+    def draw(self, shape, dtype=torch.float32, device=None):
+        """The random draws of one loss for chunks of `shape` (B, Tp, D): the path time s ~ U[0, 1]."""
+        return {"s": torch.rand(shape[0], dtype=dtype, device=device)}
+
+    def loss(self, net, a0, a1, cond, draws=None):
         """One training loss on a batch: a0 ~ rho_0 and a1 demonstrated chunks (B, Tp, D), cond (B, C)."""
-        loss = rcfm_loss(net, self.manifold, a0, a1, cond)
+        d = draws if draws is not None else self.draw(a1.shape, a1.dtype, a1.device)
+        loss = rcfm_loss(net, self.manifold, a0, a1, cond, d["s"])
         return loss, {"rcfm": loss.detach()}
 
     def initial_point(self, prior, shape, generator=None):

@@ -95,14 +95,17 @@ def sample(net, manifold, head, a0, cond, nfe):
     """K = nfe flow-map jumps over the uniform grid 0 = t_0 < ... < t_K = 1, one NFE per jump."""
     grid = torch.linspace(0, 1, nfe + 1, dtype=a0.dtype, device=a0.device)
     a = a0
-    for t0, t1 in zip(grid[:-1], grid[1:]):
+    for k, (t0, t1) in enumerate(zip(grid[:-1], grid[1:])):
         s, t = t0.expand(a.shape[0]), t1.expand(a.shape[0])
+        if head == "x1" and k == nfe - 1:
+            # The last jump ends at t = 1: Exp_a((1 - s) Log_a(Pi_M h) / (1 - s)) = Pi_M h, so skip Log and Exp.
+            return manifold.proj(net(a, (s, t), cond))
         a = flow_map(manifold, a, u_theta(net, manifold, head, a, s, t, cond), s, t)
     return a
 
 
 class RMFP:
-    """The method interface (as rfmp.RFMP): n_times = 2, loss = Algorithm 1, a_0 from the prior, K-jump sampling."""
+    """The method interface (as rfmp.RFMP): n_times = 2, the loss of Algorithm 1, a_0 from the prior, K jumps."""
 
     n_times = 2
 
@@ -114,16 +117,14 @@ class RMFP:
         self.manifold, self.head, self.eps = manifold, head, eps
         self.lambda_anchor, self.lambda_semi = lambda_anchor, lambda_semi
 
-    def loss(self, net, a0, a1, cond, times=None):
-        """Algorithm 1 on a batch a0 ~ rho_0, a1 demonstrated chunks (B, Tp, D), cond = enc_theta(o).
+    def draw(self, shape, dtype=torch.float32, device=None):
+        """The random times of one step for chunks of `shape` (B, Tp, D): the anchor time and s <= r <= t."""
+        s, r, t = sample_semigroup_times(shape[0], dtype, device)
+        return {"s_anchor": sample_anchor_time(shape[0], dtype, device), "s": s, "r": r, "t": t}
 
-        `times` = (s_anchor, s, r, t), each (B,), replaces the time laws (for tests)."""
-        M, head, n = self.manifold, self.head, a0.shape[0]
-        if times is None:
-            s_anchor = sample_anchor_time(n, a0.dtype, a0.device)
-            s, r, t = sample_semigroup_times(n, a0.dtype, a0.device)
-        else:
-            s_anchor, s, r, t = times
+    def algorithm_1(self, net, a0, a1, cond, draws):
+        """Algorithm 1 line by line: a0 ~ rho_0, a1 demonstrated chunks (B, Tp, D), cond = enc_theta(o)."""
+        M, head, s_anchor, s, r, t = self.manifold, self.head, draws["s_anchor"], draws["s"], draws["r"], draws["t"]
         # anchor term
         a_anchor, da_anchor = M.geodesic(a0, a1, as_time(s_anchor, a0))
         u_anchor = u_theta(net, M, head, a_anchor, s_anchor, s_anchor, cond)
@@ -132,6 +133,21 @@ class RMFP:
         a_s, _ = M.geodesic(a0, a1, as_time(s, a0))
         target = bootstrap_target(net, M, head, a_s, s, r, t, cond)
         semi = semigroup_loss(M, a_s, u_theta(net, M, head, a_s, s, t, cond), target, r, self.eps)
+        return total_loss(anchor, semi, self.lambda_anchor, self.lambda_semi), {"anchor": anchor, "semi": semi}
+
+    def loss(self, net, a0, a1, cond, draws=None):
+        """Algorithm 1 as computed for training: the same losses as algorithm_1, with the anchor and the
+        jump, the two evaluations that carry the gradient, in one batched forward and backward."""
+        M, head, n = self.manifold, self.head, a0.shape[0]
+        d = draws if draws is not None else self.draw(a1.shape, a1.dtype, a1.device)
+        a_anchor, da_anchor = M.geodesic(a0, a1, as_time(d["s_anchor"], a0))
+        a_s, _ = M.geodesic(a0, a1, as_time(d["s"], a0))
+        target = bootstrap_target(net, M, head, a_s, d["s"], d["r"], d["t"], cond)  # two frozen NFEs, no graph
+        both = None if cond is None else torch.cat([cond, cond])
+        u = u_theta(net, M, head, torch.cat([a_anchor, a_s]), torch.cat([d["s_anchor"], d["s"]]),
+                    torch.cat([d["s_anchor"], d["t"]]), both)  # (2B, Tp, D): u(a_sa, s_a, s_a) and u(a_s, s, t)
+        anchor = anchor_loss(M, a_anchor, u[:n], da_anchor, d["s_anchor"], self.eps)
+        semi = semigroup_loss(M, a_s, u[n:], target, d["r"], self.eps)
         loss = total_loss(anchor, semi, self.lambda_anchor, self.lambda_semi)
         return loss, {"anchor": anchor.detach(), "semi": semi.detach()}
 

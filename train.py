@@ -4,10 +4,16 @@
 AdamW with a linear warm-up then cosine decay (Sec. III-C); an exponential moving average (EMA) of the
 weights, which is what eval.py evaluates. The checkpoint (policy.py) is written atomically every
 --checkpoint-every steps and at the end; --resume continues from it and reproduces the run exactly.
+
+Data parallel: torchrun --nproc_per_node N train.py ... runs N processes under DDP (gloo on CPU, nccl
+with --device cuda), each with --batch-size chunks of every effective batch of N x batch-size. Every
+process draws the whole batch's randomness from the same seed and keeps its share, so the run equals a
+single process at the effective batch; the progress bar and the checkpoints are rank 0's.
 """
 import copy
 import dataclasses
 import math
+import os
 import pathlib
 import sys
 import time
@@ -73,10 +79,12 @@ class Args:
     """torch CPU threads (0: torch's default)"""
     max_steps: int = 0
     """stop after this many steps of the schedule (0: run every epoch); for tests and timing"""
+    device: str = "cpu"
+    """cpu, or cuda (under torchrun each process takes the GPU of its local rank)"""
     net: NetArgs = dataclasses.field(default_factory=NetArgs)
 
 
-RESUMABLE = ("resume", "max_steps", "threads", "checkpoint_every")  # options that may change on --resume
+RESUMABLE = ("resume", "max_steps", "threads", "checkpoint_every", "device")  # options that may change on --resume
 
 
 def run_folder(args):
@@ -99,28 +107,58 @@ def update_ema(ema, net, step, max_decay):
         e.lerp_(p, 1 - decay)
 
 
+class Objective(torch.nn.Module):
+    """One training loss as a module, so that DDP sees the whole step (encoding and every NFE) as one forward."""
+
+    def __init__(self, net, method):
+        super().__init__()
+        self.net, self.method = net, method
+
+    def forward(self, obs, a0, a1, draws):
+        return self.method.loss(self.net, a0, a1, self.net.encode(obs), draws)
+
+
+def start_processes(device):
+    """(rank, world size, device): (0, 1, device) for `python train.py`; under torchrun the process group
+    (gloo on CPU, nccl on GPU) is started and each process takes its GPU."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, torch.device(device)
+    rank = int(os.environ["RANK"])
+    if device == "cuda":
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', rank))}"
+        torch.cuda.set_device(device)
+    torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return rank, world, torch.device(device)
+
+
 def main(argv=None):
     args = cli.parse(Args, argv, description=__doc__)
+    rank, world, device = start_processes(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(args.seed)  # the same on every process: each one draws the whole batch's randomness
     task = envs.load(args.task)
     obs, chunks = (torch.as_tensor(x, dtype=torch.float32) for x in task.training_data(args))  # (N, To, o), (N, Tp, D)
     n_windows, horizon, action_dim = chunks.shape
     A, M = task.ACTION_MANIFOLD, Power(task.ACTION_MANIFOLD, horizon)
 
     normalizer = Normalizer.fit(obs)
-    obs = normalizer(obs)
-    means = sphere_means(A, chunks)
+    obs, chunks = normalizer(obs).to(device), chunks.to(device)
+    means = sphere_means(A, chunks.cpu())
     prior = make_prior(A, sphere=args.prior, scale=args.prior_scale, means=means)
     method = make_method(args.method, M, args.lambda_anchor, args.lambda_semi, means)
     net_spec = {"action_dim": action_dim, "obs_dim": obs.shape[-1], "obs_horizon": obs.shape[1],
                 "n_times": method.n_times, **dataclasses.asdict(args.net)}
-    net = build_net(net_spec)
+    net = build_net(net_spec).to(device)
     ema = copy.deepcopy(net).requires_grad_(False)
+    objective = Objective(net, method)
+    if world > 1:
+        objective = torch.nn.parallel.DistributedDataParallel(objective)
 
-    batch_size = min(args.batch_size, n_windows)
-    steps_per_epoch = n_windows // batch_size
+    batch_size = min(args.batch_size, n_windows // world)  # per process
+    global_batch = batch_size * world
+    steps_per_epoch = n_windows // global_batch
     total_steps = args.epochs * steps_per_epoch
     optimizer = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(args.warmup_steps, total_steps))
@@ -132,35 +170,42 @@ def main(argv=None):
         changed = [k for k, v in dataclasses.asdict(args).items() if k not in RESUMABLE and state["config"].get(k) != v]
         if changed:
             raise ValueError(f"{path} was written with other values of {', '.join(changed)}; resume with the same options")
+        if state.get("world_size", 1) != world:
+            raise ValueError(f"{path} was written by {state.get('world_size', 1)} processes; resume with as many")
         net.load_state_dict(state["model"])
         ema.load_state_dict(state["ema"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["rng"])
         step = state["step"]
-    elif path.exists():
+    elif path.exists() and rank == 0:
         print(f"overwriting the run in {folder} (pass --resume to continue it)", file=sys.stderr)
 
     def checkpoint():
         save_checkpoint(path, {
-            "config": dataclasses.asdict(args), "step": step, "model": net.state_dict(), "ema": ema.state_dict(),
-            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": torch.get_rng_state(),
-            "normalizer": normalizer.state_dict(), "manifold": repr(A), "net": net_spec,
+            "config": dataclasses.asdict(args), "step": step, "world_size": world, "model": net.state_dict(),
+            "ema": ema.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+            "rng": torch.get_rng_state(), "normalizer": normalizer.state_dict(), "manifold": repr(A), "net": net_spec,
             "prior": {"sphere": args.prior, "scale": args.prior_scale, "means": means},
             "horizons": {"observation": obs.shape[1], "prediction": horizon, "action": task.Ta}})
 
     last = min(total_steps, args.max_steps or total_steps)
-    bar = tqdm(total=last, initial=step, desc=f"{args.method} {args.shape}", unit="step", dynamic_ncols=True)
+    if world > 1 and rank == 0:
+        print(f"{world} processes x batch {batch_size} = effective batch {global_batch}", file=sys.stderr)
+    bar = tqdm(total=last, initial=step, desc=f"{args.method} {args.shape}", unit="step", dynamic_ncols=True,
+               disable=rank != 0)
     start = time.time()
     net.train()
+    mine = slice(rank, None, world)  # this process's share of a global batch, as torch's DistributedSampler splits
     while step < last:
         epoch, offset = divmod(step, steps_per_epoch)
         # the order of an epoch depends on (seed, epoch) only, so a resumed run sees the same batches
         order = torch.randperm(n_windows, generator=torch.Generator().manual_seed(args.seed * 1_000_003 + epoch))
-        for index in order[offset * batch_size:steps_per_epoch * batch_size].split(batch_size):
-            a1 = chunks[index]
-            a0 = method.initial_point(prior, (len(index), horizon))
-            loss, parts = method.loss(net, a0, a1, net.encode(obs[index]))
+        for index in order[offset * global_batch:steps_per_epoch * global_batch].split(global_batch):
+            a0 = method.initial_point(prior, (global_batch, horizon))[mine].to(device)
+            draws = {k: v[mine].to(device) for k, v in method.draw((global_batch, horizon, action_dim)).items()}
+            local = index[mine].to(device)
+            loss, parts = objective(obs[local], a0, chunks[local], draws)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -169,12 +214,15 @@ def main(argv=None):
             step += 1
             bar.update()
             bar.set_postfix({k: f"{v.item():.4f}" for k, v in parts.items()}, refresh=False)
-            if step % args.checkpoint_every == 0 or step == last:
+            if rank == 0 and (step % args.checkpoint_every == 0 or step == last):
                 checkpoint()
             if step == last:
                 break
     bar.close()
-    print(f"{step} steps in {time.time() - start:.0f} s; checkpoint {path}")
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    if rank == 0:
+        print(f"{step} steps in {time.time() - start:.0f} s; checkpoint {path}")
     return path
 
 

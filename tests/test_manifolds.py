@@ -117,6 +117,26 @@ def test_finite_values_and_gradients(manifold, case, dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", CASES)
+def test_inference_path_gives_the_training_values(case, dtype):
+    """Without autograd, sqrt and sin(x)/x take one-op forms (torch.sqrt, torch.sinc): the same values."""
+    manifold, gen = Power(KITCHEN, 2), torch.Generator().manual_seed(5)
+    x = random_point(manifold, (8,), dtype=dtype, generator=gen)
+    y = {"identical": x.clone(), "1e-7 apart": manifold.exp(x, random_tangent(manifold, x, 1e-7, gen)),
+         "antipodal": manifold.proj(-x), "zero tangent": random_point(manifold, (8,), dtype, gen)}[case]
+    v = torch.zeros_like(x) if case == "zero tangent" else random_tangent(manifold, x, generator=gen)
+    v = torch.cat([v[:4], 1e-5 * v[4:]])  # angles on both sides of the series' switch
+
+    def maps(x, y, v):
+        return manifold.exp(x, v), manifold.log(x, y), manifold.dist(x, y), manifold.norm(x, v)
+    fast = maps(x, y, v)
+    slow = maps(*(z.clone().requires_grad_() for z in (x, y, v)))
+    tol = {"rtol": 0, "atol": 4 * torch.finfo(dtype).eps}
+    for f, s in zip(fast, slow):
+        torch.testing.assert_close(f, s.detach(), **tol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_exact_values_at_degenerate_inputs(dtype):
     sphere = Sphere(3)
     x = random_point(sphere, (8,), dtype, torch.Generator().manual_seed(4))

@@ -175,11 +175,8 @@ def test_euclidean_reductions():
         torch.testing.assert_close(rdp_eps.sample(net, a0, None, nfe), reference, rtol=1e-9, atol=1e-9)
         torch.testing.assert_close(dp.sample(net, a0, None, nfe), reference, rtol=1e-9, atol=1e-9)
     a1 = torch.randn(6, 8, 3, dtype=F64)
-    torch.manual_seed(5)
-    loss_rdp, _ = rdp_eps.loss(net, None, a1, None)
-    torch.manual_seed(5)
-    loss_dp, _ = dp.loss(net, None, a1, None)
-    torch.testing.assert_close(loss_rdp, loss_dp)
+    draws = dp.draw(a1.shape, F64)
+    torch.testing.assert_close(rdp_eps.loss(net, None, a1, None, draws)[0], dp.loss(net, None, a1, None, draws)[0])
 
 
 class MLP(torch.nn.Module):

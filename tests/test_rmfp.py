@@ -207,9 +207,9 @@ def test_eq_12_total():
     a0, a1 = random_point(M, (8,), generator=gen), random_point(M, (8,), generator=gen)
     net = tiny_net(2)
     cond = net.encode(torch.randn(8, 2, 4, dtype=F64, generator=gen))
-    times = (torch.rand(8, dtype=F64, generator=gen), *ordered_times(8, gen))
-    _, parts = rmfp.RMFP(M, lambda_anchor=1.0, lambda_semi=1.0).loss(net, a0, a1, cond, times)
-    loss, parts2 = rmfp.RMFP(M, lambda_anchor=2.0, lambda_semi=5.0).loss(net, a0, a1, cond, times)
+    draws = dict(zip(("s_anchor", "s", "r", "t"), (torch.rand(8, dtype=F64, generator=gen), *ordered_times(8, gen))))
+    _, parts = rmfp.RMFP(M, lambda_anchor=1.0, lambda_semi=1.0).loss(net, a0, a1, cond, draws)
+    loss, parts2 = rmfp.RMFP(M, lambda_anchor=2.0, lambda_semi=5.0).loss(net, a0, a1, cond, draws)
     torch.testing.assert_close(parts, parts2)
     torch.testing.assert_close(loss, 2.0 * parts["anchor"] + 5.0 * parts["semi"])
     with pytest.raises(ValueError, match="lambda_anchor"):
@@ -233,11 +233,11 @@ def test_algorithm_1(head):
     gen = torch.Generator().manual_seed(10)
     a0, a1 = random_point(M, (8,), generator=gen), random_point(M, (8,), generator=gen)
     obs = torch.randn(8, 2, 4, dtype=F64, generator=gen)
-    times = (torch.rand(8, dtype=F64, generator=gen), *ordered_times(8, gen))
-    s_anchor, s, r, t = times
+    s_anchor, s, r, t = torch.rand(8, dtype=F64, generator=gen), *ordered_times(8, gen)
+    draws = {"s_anchor": s_anchor, "s": s, "r": r, "t": t}
     net = Counting(tiny_net(2, action_dim=4))
     method = rmfp.RMFP(M, head=head, lambda_semi=5.0)
-    loss, _ = method.loss(net, a0, a1, net.net.encode(obs), times)
+    loss, _ = method.algorithm_1(net, a0, a1, net.net.encode(obs), draws)
     # four NFEs: the anchor at (s_a, s_a), the legs (s, r) and (r, t) without a graph, the jump (s, t)
     expected = [(s_anchor, s_anchor), (s, r), (r, t), (s, t)]
     assert len(net.calls) == 4 and all(torch.equal(c[1][0], p) and torch.equal(c[1][1], q) for c, (p, q) in zip(net.calls, expected))
@@ -262,6 +262,29 @@ def test_algorithm_1(head):
     semi_leaky = rmfp.semigroup_loss(M, a_s, rmfp.u_theta(net.net, M, head, a_s, s, t, cond), leaky, r)
     leaky_grads = torch.autograd.grad(anchor + 5.0 * semi_leaky, list(net.net.parameters()))
     assert max((g - lg).abs().max() for g, lg in zip(grads, leaky_grads)) > 1e-6
+
+
+@pytest.mark.parametrize("head", rmfp.HEADS)
+def test_lean_step_equals_algorithm_1(head):
+    """The training loss batches the anchor and the jump into one forward: same losses and gradients,
+    three network calls instead of four, one of them (2B wide) with a graph."""
+    M = Power(Product(Euclidean(1), Sphere(2)), 8)
+    gen = torch.Generator().manual_seed(12)
+    a0, a1 = random_point(M, (8,), generator=gen), random_point(M, (8,), generator=gen)
+    obs = torch.randn(8, 2, 4, dtype=F64, generator=gen)
+    net = Counting(tiny_net(2, action_dim=4))
+    method = rmfp.RMFP(M, head=head, lambda_semi=5.0)
+    draws = method.draw(a1.shape, F64)
+    plain, plain_parts = method.algorithm_1(net, a0, a1, net.net.encode(obs), draws)
+    plain_grads = torch.autograd.grad(plain, list(net.net.parameters()))
+    net.calls.clear()
+    lean, lean_parts = method.loss(net, a0, a1, net.net.encode(obs), draws)
+    lean_grads = torch.autograd.grad(lean, list(net.net.parameters()))
+    torch.testing.assert_close(lean, plain)
+    torch.testing.assert_close({k: v.detach() for k, v in plain_parts.items()}, lean_parts)
+    for g, p in zip(lean_grads, plain_grads):
+        torch.testing.assert_close(g, p)
+    assert [(len(c[0]), c[2]) for c in net.calls] == [(8, False), (8, False), (16, True)]
 
 
 def test_time_laws():
@@ -304,3 +327,18 @@ def test_samples_on_manifold_at_every_nfe(head):
     for nfe in (1, 2, 5, 10):
         a1 = rmfp.RMFP(M, head=head).sample(net, a0, cond, nfe)
         assert (a1[..., 3:7].norm(dim=-1) - 1).abs().max() < 1e-5
+
+
+def test_x1_last_jump_shortcut_equals_the_flow_map():
+    """sample() ends the x1 head with Pi_M h instead of Exp_a((1 - s) Log_a(Pi_M h) / (1 - s)): the same point."""
+    M = Power(Product(Euclidean(3), Sphere(3), Euclidean(2)), 8)
+    net = tiny_net(2, action_dim=9, dtype=F64)
+    cond = net.encode(torch.randn(4, 2, 4, dtype=F64))
+    a0 = random_point(M, (4,), dtype=F64)
+    for nfe in (1, 3):
+        grid = torch.linspace(0, 1, nfe + 1, dtype=F64)
+        a = a0
+        for t0, t1 in zip(grid[:-1], grid[1:]):
+            s, t = t0.expand(4), t1.expand(4)
+            a = rmfp.flow_map(M, a, rmfp.u_theta(net, M, "x1", a, s, t, cond), s, t)
+        torch.testing.assert_close(rmfp.sample(net, M, "x1", a0, cond, nfe), a, rtol=0, atol=1e-12)

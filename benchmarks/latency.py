@@ -1,0 +1,124 @@
+"""Per-chunk inference latency at batch 1, every method at NFE 1, 2, 5 and 10, beside one bare forward.
+
+    python benchmarks/latency.py [--repeats 100] [--threads 0] [--compile]
+
+A chunk is the whole policy call: an observation stack in (numpy), normalisation, encoding, the
+sampler's start, `nfe` network evaluations and the manifold maps, an action chunk on the manifold out
+(numpy). The bare forward is one call of the same network on a tensor already in place. Medians over
+--repeats rounds, all in one run: a round times the bare forward and every NFE of one method in turn,
+and the methods take turns in 20 blocks of rounds, so that drift of the machine hits all alike. Weights are random (latency does not depend on them).
+Networks: the state networks of spherical LASA, spherical Push-T (20 observed numbers: the agent and
+nine keypoints of the block, action on S^2) and Franka Kitchen (the 60-number state, action on
+R^3 x S^3 x R^2), with train.py's default widths, and Push-T's with Diffusion Policy's widths
+(256, 512, 1024) for reference. --compile adds torch.compile'd networks beside the eager ones.
+"""
+import dataclasses
+import functools
+import pathlib
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+import cli  # noqa: E402
+from manifolds import Euclidean, Power, Product, Sphere, make_prior  # noqa: E402
+from policy import METHODS, PAPER_NAMES, Normalizer, Policy, build_net, make_method  # noqa: E402
+from train import NetArgs  # noqa: E402
+
+NFES = (1, 2, 5, 10)
+KITCHEN = Product(Euclidean(3), Sphere(3), Euclidean(2))
+SETTINGS = {  # name: (action manifold, observation size, UNet widths)
+    "LASA": (Sphere(2), 3, NetArgs().down_dims),
+    "Push-T": (Sphere(2), 20, NetArgs().down_dims),
+    "Kitchen": (KITCHEN, 60, NetArgs().down_dims),
+    "Push-T, DP widths": (Sphere(2), 20, (256, 512, 1024)),
+}
+
+
+@dataclasses.dataclass
+class Args:
+    repeats: int = 100
+    """timed rounds per method; a round calls its bare forward and each NFE once, in turn"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+    compile: bool = False
+    """also time torch.compile'd networks"""
+    settings: tuple[str, ...] = tuple(SETTINGS)
+    """which networks to time"""
+
+
+def interleaved_medians_ms(groups, repeats, blocks=20, warmup=2):
+    """Median wall time (ms) of every call of every group (one network each). The groups take turns in
+    `blocks` blocks, so that drift of the machine hits all of them alike; within a block a group's calls
+    are timed round-robin on its network, warm in cache as in a control loop, after `warmup` rounds."""
+    times = {(group, key): [] for group, calls in groups.items() for key in calls}
+    for block in range(blocks):
+        for group, calls in groups.items():
+            for round_ in range(warmup + len(range(block, repeats, blocks))):
+                for key, call in calls.items():
+                    start = time.perf_counter()
+                    call()
+                    if round_ >= warmup:
+                        times[group, key].append(time.perf_counter() - start)
+    return {key: 1000 * statistics.median(t) for key, t in times.items()}
+
+
+def build(setting, method_name, horizon=16, obs_horizon=2):
+    action, obs_dim, widths = SETTINGS[setting]
+    centers = [Sphere(f.dim).proj(torch.ones(f.ambient_dim)) for f in getattr(action, "factors", (action,))
+               if isinstance(f, Sphere)]
+    method = make_method(method_name, Power(action, horizon), 1.0, 1.0, centers)
+    spec = {"action_dim": action.ambient_dim, "obs_dim": obs_dim, "obs_horizon": obs_horizon,
+            "n_times": method.n_times, **dataclasses.asdict(NetArgs(down_dims=widths))}
+    torch.manual_seed(0)
+    net = build_net(spec).eval()
+    prior = make_prior(action, sphere="hemi", means=centers)
+    normalizer = Normalizer(torch.zeros(obs_dim), torch.ones(obs_dim))
+    return Policy(net, method, prior, normalizer, horizon), np.random.default_rng(0).normal(size=(1, obs_horizon, obs_dim))
+
+
+def bare_forward(policy):
+    net, horizon = policy.net, policy.horizon
+    a = torch.randn(1, horizon, net.unet.final[-1].out_channels)
+    times = tuple(torch.full((1,), 0.5) for _ in range(net.unet.n_times))
+    cond = torch.randn(1, net.encoder.out_dim)
+
+    def call():
+        with torch.inference_mode():
+            net(a, times, cond)
+    return call
+
+
+def main(argv=None):
+    args = cli.parse(Args, argv, description=__doc__)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; median of {args.repeats} rounds at batch 1, ms")
+    for setting in args.settings:
+        variants = [("eager", lambda p: p)] + ([("compiled", compiled)] if args.compile else [])
+        for variant, prepare in variants:
+            groups = {}
+            for name in METHODS:
+                policy, obs = build(setting, name)
+                policy = prepare(policy)
+                groups[name] = {"bare": bare_forward(policy), **{nfe: functools.partial(policy, obs, nfe) for nfe in NFES}}
+            ms = interleaved_medians_ms(groups, args.repeats)
+            print(f"\n{setting} ({variant}; {sum(p.numel() for p in policy.net.parameters()) / 1e6:.2f} M parameters)")
+            print(f"{'method':<9}| {'bare fwd':>8} | " + " | ".join(f"NFE {n:<3}" for n in NFES) + " | NFE 1 / fwd")
+            for name in METHODS:
+                print(f"{PAPER_NAMES[name]:<9}| {ms[name, 'bare']:8.3f} | "
+                      + " | ".join(f"{ms[name, n]:7.3f}" for n in NFES) + f" | {ms[name, 1] / ms[name, 'bare']:.2f}x")
+            for head in ("rmfp-x1", "rmfp-v"):
+                print(f"RFM at NFE 10 / {PAPER_NAMES[head]} at NFE 1: {ms['rfmp', 10] / ms[head, 1]:.1f}x")
+
+
+def compiled(policy):
+    return policy.compile()
+
+
+if __name__ == "__main__":
+    cli.run(main)

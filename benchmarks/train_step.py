@@ -1,0 +1,81 @@
+"""Wall time of one training step of every method at the same batch and network, with the ratio to RFMP.
+
+    python benchmarks/train_step.py [--batch-size 64] [--repeats 30] [--threads 0]
+
+One step is what train.py does per batch: draw the randomness, encode, the method's loss (RMFP: the
+lean form of Algorithm 1, and the plain one beside it), backward, AdamW step. LASA's data shapes and
+train.py's default network; medians over --repeats steps after a warm-up, all in one run.
+"""
+import dataclasses
+import pathlib
+import statistics
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+import cli  # noqa: E402
+from manifolds import Power, Sphere, make_prior  # noqa: E402
+from policy import METHODS, PAPER_NAMES, build_net, make_method  # noqa: E402
+from train import NetArgs  # noqa: E402
+
+
+@dataclasses.dataclass
+class Args:
+    batch_size: int = 64
+    """chunks per step (train.py's default)"""
+    repeats: int = 30
+    """timed steps per method (after 5 warm-up steps)"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+
+
+def step_time(name, args, plain=False, horizon=16):
+    torch.manual_seed(0)
+    A = Sphere(2)
+    center = torch.tensor([0.0, 0.0, 1.0])
+    method = make_method(name, Power(A, horizon), 1.0, 5.0, [center])
+    net = build_net({"action_dim": 3, "obs_dim": 3, "obs_horizon": 2, "n_times": method.n_times,
+                     **dataclasses.asdict(NetArgs())})
+    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-4)
+    prior = make_prior(A, sphere="hemi", means=[center])
+    obs = torch.randn(args.batch_size, 2, 3)
+    a1 = A.proj(torch.randn(args.batch_size, horizon, 3) + center)
+    loss_fn = method.algorithm_1 if plain else method.loss
+
+    def step():
+        a0 = method.initial_point(prior, (args.batch_size, horizon))
+        draws = method.draw(a1.shape)
+        loss, _ = loss_fn(net, a0, a1, net.encode(obs), draws)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    for _ in range(5):
+        step()
+    times = []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - start)
+    return 1000 * statistics.median(times)
+
+
+def main(argv=None):
+    args = cli.parse(Args, argv, description=__doc__)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {args.batch_size}, "
+          f"UNet widths {NetArgs().down_dims}; median of {args.repeats} steps")
+    rows = [(PAPER_NAMES[name], step_time(name, args)) for name in METHODS]
+    rows += [(f"{PAPER_NAMES[name]} plain", step_time(name, args, plain=True)) for name in ("rmfp-v", "rmfp-x1")]
+    rfmp = rows[0][1]
+    print(f"{'method':<14}| {'ms / step':>9} | vs RFM")
+    for label, ms in rows:
+        print(f"{label:<14}| {ms:9.1f} | {ms / rfmp:.2f}x")
+
+
+if __name__ == "__main__":
+    cli.run(main)
