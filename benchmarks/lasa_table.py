@@ -90,9 +90,9 @@ def format_table(table):
     lines = ["Method    " + "".join(f"| NFE {n:<25}" for n in NFES),
              "          " + "".join(cell.format("DTW", "(paper)", "Jerk", "(paper)") for _ in NFES)]
     for method, row in table.items():
-        paper = PAPER.get(method, [(float("nan"), float("nan"))] * len(NFES))
+        paper = [(f"({pd:.3f})", f"({pj:.0f})") for pd, pj in PAPER[method]] if method in PAPER else [("", "")] * len(NFES)
         lines.append(f"{PAPER_NAMES.get(method, method):<10}" + "".join(
-            cell.format(f"{d:.3f}", f"({pd:.3f})", f"{j:.0f}", f"({pj:.0f})") for (d, j), (pd, pj) in zip(row, paper)))
+            cell.format(f"{d:.3f}", pd, f"{j:.0f}", pj) for (d, j), (pd, pj) in zip(row, paper)))
     return "\n".join(lines)
 
 

@@ -9,8 +9,8 @@ sampler's start, `nfe` network evaluations and the manifold maps, an action chun
 and the methods take turns in 20 blocks of rounds, so that drift of the machine hits all alike. Weights are random (latency does not depend on them).
 Networks: the state networks of spherical LASA, spherical Push-T (20 observed numbers: the agent and
 nine keypoints of the block, action on S^2) and Franka Kitchen (the 60-number state, action on
-R^3 x S^3 x R^2), with train.py's default widths, and Push-T's with Diffusion Policy's widths
-(256, 512, 1024) for reference. --compile adds torch.compile'd networks beside the eager ones.
+R^3 x S^3 x R^2), with train.py's default widths; and on request (--settings Push-T-DP) Push-T's
+with Diffusion Policy's widths (256, 512, 1024), for reference. --compile adds torch.compile'd networks beside the eager ones.
 """
 import dataclasses
 import functools
@@ -35,7 +35,7 @@ SETTINGS = {  # name: (action manifold, observation size, UNet widths)
     "LASA": (Sphere(2), 3, NetArgs().down_dims),
     "Push-T": (Sphere(2), 20, NetArgs().down_dims),
     "Kitchen": (KITCHEN, 60, NetArgs().down_dims),
-    "Push-T, DP widths": (Sphere(2), 20, (256, 512, 1024)),
+    "Push-T-DP": (Sphere(2), 20, (256, 512, 1024)),  # opt-in: --settings Push-T-DP (slow)
 }
 
 
@@ -47,8 +47,10 @@ class Args:
     """torch CPU threads (0: torch's default)"""
     compile: bool = False
     """also time torch.compile'd networks"""
-    settings: tuple[str, ...] = tuple(SETTINGS)
-    """which networks to time"""
+    methods: tuple[str, ...] = tuple(METHODS)
+    """which methods to time"""
+    settings: tuple[str, ...] = ("LASA", "Push-T", "Kitchen")
+    """which networks to time, of LASA, Push-T, Kitchen and Push-T-DP"""
 
 
 def interleaved_medians_ms(groups, repeats, blocks=20, warmup=2):
@@ -97,23 +99,28 @@ def main(argv=None):
     args = cli.parse(Args, argv, description=__doc__)
     if args.threads:
         torch.set_num_threads(args.threads)
+    for field, names, known in (("--settings", args.settings, SETTINGS), ("--methods", args.methods, METHODS)):
+        unknown = [name for name in names if name not in known]
+        if unknown:
+            raise ValueError(f"{field}: unknown {', '.join(unknown)}; choose from {', '.join(known)}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; median of {args.repeats} rounds at batch 1, ms")
     for setting in args.settings:
         variants = [("eager", lambda p: p)] + ([("compiled", compiled)] if args.compile else [])
         for variant, prepare in variants:
             groups = {}
-            for name in METHODS:
+            for name in args.methods:
                 policy, obs = build(setting, name)
                 policy = prepare(policy)
                 groups[name] = {"bare": bare_forward(policy), **{nfe: functools.partial(policy, obs, nfe) for nfe in NFES}}
             ms = interleaved_medians_ms(groups, args.repeats)
             print(f"\n{setting} ({variant}; {sum(p.numel() for p in policy.net.parameters()) / 1e6:.2f} M parameters)")
             print(f"{'method':<9}| {'bare fwd':>8} | " + " | ".join(f"NFE {n:<3}" for n in NFES) + " | NFE 1 / fwd")
-            for name in METHODS:
+            for name in args.methods:
                 print(f"{PAPER_NAMES[name]:<9}| {ms[name, 'bare']:8.3f} | "
                       + " | ".join(f"{ms[name, n]:7.3f}" for n in NFES) + f" | {ms[name, 1] / ms[name, 'bare']:.2f}x")
-            for head in ("rmfp-x1", "rmfp-v"):
-                print(f"RFM at NFE 10 / {PAPER_NAMES[head]} at NFE 1: {ms['rfmp', 10] / ms[head, 1]:.1f}x")
+            for head in ("rmfp-x1", "rmfp-v") if "rfmp" in args.methods else ():
+                if head in args.methods:
+                    print(f"RFM at NFE 10 / {PAPER_NAMES[head]} at NFE 1: {ms['rfmp', 10] / ms[head, 1]:.1f}x")
 
 
 def compiled(policy):

@@ -4,7 +4,8 @@
 
 One step is what train.py does per batch: draw the randomness, encode, the method's loss (RMFP: the
 lean form of Algorithm 1, and the plain one beside it), backward, AdamW step. LASA's data shapes and
-train.py's default network; medians over --repeats steps after a warm-up, all in one run.
+train.py's default network; medians over --repeats steps after a warm-up, all in one run, the
+methods taking turns step by step so that drift of the machine hits all alike.
 """
 import dataclasses
 import pathlib
@@ -27,12 +28,13 @@ class Args:
     batch_size: int = 64
     """chunks per step (train.py's default)"""
     repeats: int = 30
-    """timed steps per method (after 5 warm-up steps)"""
+    """timed steps per method (after 5 warm-up steps); the methods take turns step by step"""
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
 
 
-def step_time(name, args, plain=False, horizon=16):
+def make_step(name, args, plain=False, horizon=16):
+    """One training step of a method, as a closure over its own network, optimiser and batch."""
     torch.manual_seed(0)
     A = Sphere(2)
     center = torch.tensor([0.0, 0.0, 1.0])
@@ -52,15 +54,21 @@ def step_time(name, args, plain=False, horizon=16):
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+    return step
 
-    for _ in range(5):
-        step()
-    times = []
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
+
+def medians_ms(steps, repeats, warmup=5):
+    """Median time of each step, the methods taking turns step by step so that drift hits all alike."""
+    for _ in range(warmup):
+        for step in steps.values():
+            step()
+    times = {label: [] for label in steps}
+    for _ in range(repeats):
+        for label, step in steps.items():
+            start = time.perf_counter()
+            step()
+            times[label].append(time.perf_counter() - start)
+    return {label: 1000 * statistics.median(t) for label, t in times.items()}
 
 
 def main(argv=None):
@@ -69,12 +77,12 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {args.batch_size}, "
           f"UNet widths {NetArgs().down_dims}; median of {args.repeats} steps")
-    rows = [(PAPER_NAMES[name], step_time(name, args)) for name in METHODS]
-    rows += [(f"{PAPER_NAMES[name]} plain", step_time(name, args, plain=True)) for name in ("rmfp-v", "rmfp-x1")]
-    rfmp = rows[0][1]
+    steps = {PAPER_NAMES[name]: make_step(name, args) for name in METHODS}
+    steps.update({f"{PAPER_NAMES[name]} plain": make_step(name, args, plain=True) for name in ("rmfp-v", "rmfp-x1")})
+    ms = medians_ms(steps, args.repeats)
     print(f"{'method':<14}| {'ms / step':>9} | vs RFM")
-    for label, ms in rows:
-        print(f"{label:<14}| {ms:9.1f} | {ms / rfmp:.2f}x")
+    for label, t in ms.items():
+        print(f"{label:<14}| {t:9.1f} | {t / ms[PAPER_NAMES['rfmp']]:.2f}x")
 
 
 if __name__ == "__main__":
