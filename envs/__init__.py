@@ -8,7 +8,7 @@
 """
 import importlib
 
-TASKS = ("lasa",)
+TASKS = ("lasa", "pusht")
 
 
 def load(task):
