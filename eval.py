@@ -2,7 +2,8 @@
 
 Rebuilds the policy from the checkpoint alone (the newest runs/*/ckpt.pt by default), rolls it out on
 its task with each NFE budget, prints the scores in the layout of the paper's table for the task,
-writes them as JSON and saves a picture of the rollouts (for LASA the paper's Fig. 1).
+writes them as JSON and saves a picture of the rollouts (for LASA the paper's Fig. 1; for Push-T
+frames of the first episode at each NFE).
 """
 import dataclasses
 import json
@@ -10,6 +11,7 @@ import pathlib
 import time
 import types
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -34,6 +36,8 @@ class Args:
     """evaluate the raw weights instead of their exponential moving average"""
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
+    episodes: int = 0
+    """evaluation episodes on pusht (0: the protocol's 50)"""
 
 
 def newest_checkpoint():
@@ -74,7 +78,7 @@ def main(argv=None):
     config = checkpoint["config"]
     policy = policy_from_checkpoint(checkpoint, ema=not args.raw)
     task = envs.load(config["task"])
-    task_args = types.SimpleNamespace(**config)  # what the task's evaluate() reads, e.g. .shape
+    task_args = types.SimpleNamespace(**config, episodes=args.episodes)  # what evaluate() reads, e.g. .shape
     results = []
     for nfe in tqdm(args.nfe, desc="rollouts per NFE", leave=False):
         generator = torch.Generator().manual_seed(args.seed)
@@ -82,15 +86,18 @@ def main(argv=None):
         scores = task.evaluate(lambda obs: policy(obs, nfe, generator), task_args)
         results.append({"nfe": nfe, **scores, "seconds": time.time() - start})
     name = PAPER_NAMES.get(config["method"], config["method"])
-    print(f"{ckpt_path} ({config['task']} {config.get('shape', '')}, step {checkpoint['step']})")
-    print(table(name, results))
+    where = f"{config['task']} {config['shape']}" if config["task"] == "lasa" else config["task"]
+    print(f"{ckpt_path} ({where}, step {checkpoint['step']})")
+    print(getattr(task, "table", table)(name, results))
 
     json_path = pathlib.Path(args.json) if args.json else ckpt_path.with_name("eval.json")
-    plain = [{k: v for k, v in r.items() if k not in ("paths", "demos")} for r in results]
+    plain = [{k: v for k, v in r.items() if not isinstance(v, np.ndarray)} for r in results]  # no rollouts
     json_path.write_text(json.dumps({"checkpoint": str(ckpt_path), "step": checkpoint["step"], "config": config,
                                      "ema": not args.raw, "results": plain}, indent=2))
     figure_path = pathlib.Path(args.figure) if args.figure else ckpt_path.with_name("eval.png")
-    if hasattr(task, "draw"):
+    if hasattr(task, "save_figure"):
+        task.save_figure(results, figure_path, name)
+    elif hasattr(task, "draw"):
         save_figure(task, results, figure_path, name)
     print(f"scores: {json_path}; picture: {figure_path}")
     return plain

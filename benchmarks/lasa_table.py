@@ -55,8 +55,8 @@ class Args:
 
 
 def default_epochs():
-    import train
-    return train.Args().epochs
+    from envs.lasa import EPOCHS
+    return EPOCHS
 
 
 def train_and_eval(folder, method, shape, seed, epochs, extra):

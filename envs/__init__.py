@@ -1,8 +1,10 @@
 """Benchmarks, one small file each. A task module offers:
 
     ACTION_MANIFOLD, To, Tp, Ta       the action manifold A and the observation/prediction/action horizons
+    EPOCHS                            train.py's default number of epochs on the task
     training_data(args) -> (obs (N, To, obs_dim), chunks (N, Tp, D))   every training window, numpy
     evaluate(policy, args) -> dict    closed-loop scores of policy(obs (B, To, obs_dim)) -> (B, Tp, D)
+    table(name, results), save_figure(results, path, title)   optional: eval.py's printout and picture
 
 `load(task)` imports the module of a --task name, so that one benchmark's simulator is not needed by another.
 """

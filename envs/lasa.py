@@ -15,7 +15,7 @@ Protocol, after Braun et al. (2024), whom the paper follows:
   scores 1.0). Both are reported as the median over starts (and over characters in Table I).
 - The ten characters of the benchmark: BENCHMARK.
 
-Exports: SHAPES, MULTIMODAL, BENCHMARK, horizons To/Tp/Ta, ACTION_MANIFOLD, load_demos, project,
+Exports: SHAPES, MULTIMODAL, BENCHMARK, horizons To/Tp/Ta, ACTION_MANIFOLD, EPOCHS, load_demos, project,
 unproject, windows, training_data, rollout, evaluate, dtw, jerk, score, draw.
 """
 import contextlib
@@ -34,6 +34,7 @@ BENCHMARK = ("Angle", "CShape", "GShape", "JShape", "NShape", "PShape", "Sshape"
 SCALE, SUBSAMPLE, LENGTH = 0.08, 5, 200
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Sphere(2)
+EPOCHS = 100  # train.py's default budget on this task: 2100 steps, about 7 minutes on 2 CPU cores
 
 
 def _raw(shape):

@@ -33,7 +33,7 @@ Demonstrations live in one layout, Diffusion Policy's replay buffer: data/state 
 block x, y, angle; data/action (N, 2) the commanded target; data/keypoint (N, 9, 2); meta/episode_ends.
 `load_replay` reads their pusht_cchi_v7_replay.zarr or our generated .npz (pusht_expert.py writes it).
 
-Exports: To, Tp, Ta, ACTION_MANIFOLD, GOAL_POSE, to_sphere, to_plane, tee_polygon, keypoints, coverage,
+Exports: To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, GOAL_POSE, to_sphere, to_plane, tee_polygon, keypoints, coverage,
 PushTEnv, load_replay, windows, training_data, evaluate, table, render_state, save_figure.
 """
 import pathlib
@@ -47,6 +47,7 @@ from manifolds import Sphere
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Sphere(2)
+EPOCHS = 10  # train.py's default budget here, set by the CPU: see README, "Spherical Push-T"
 WORKSPACE, CENTRE, SCALE = 512, 256.0, 512.0
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 SUCCESS_COVERAGE = 0.95

@@ -1,6 +1,6 @@
 """A scripted pushing expert for Push-T and the offline generator of its demonstrations.
 
-    python envs/pusht_expert.py [--episodes 200] [--seed 0] [--out data/pusht_expert.npz]
+    python envs/pusht_expert.py [--episodes 200] [--seed 0] [--out data/pusht_expert.npz]   (about 25 s on 1 core)
 
 How the expert works. Every control step (10 Hz) it looks at the pose error of the block: the vector
 from the block's centre of gravity to the goal's, e_p (pixels), and the wrapped angle error e_theta, and
@@ -26,12 +26,14 @@ step and the target commanded, and written in their replay layout (data/state, d
 data/keypoint, meta/episode_ends) to an .npz, atomically (a temporary file, then a rename).
 Episode e starts from PushTEnv.reset(seed = seed + e); evaluation seeds start at 100000.
 
-Exports: Expert, expert_episode, generate.
+Exports: Expert, expert_episode, generate, Args, main.
 """
+import dataclasses
 import os
 import pathlib
 import sys
 import tempfile
+import time
 
 import numpy as np
 import shapely
@@ -150,7 +152,8 @@ class Expert:
 
 
 def expert_episode(seed, style_seed=None, max_steps=300):
-    """One expert episode from PushTEnv.reset(seed): (states (T, 5), actions (T, 2), best coverage)."""
+    """One expert episode from PushTEnv.reset(seed), in the style drawn from style_seed (default: seed):
+    (states (T, 5), actions (T, 2), best coverage, final coverage)."""
     env = PushTEnv(max_steps=max_steps)
     _, info = env.reset(seed=seed)
     expert = Expert(np.random.default_rng(seed if style_seed is None else style_seed))
@@ -163,18 +166,19 @@ def expert_episode(seed, style_seed=None, max_steps=300):
         best = max(best, info["coverage"])
         if terminated or truncated:
             break
-    return np.array(states), np.array(actions), best
+    return np.array(states), np.array(actions), best, info["coverage"]
 
 
 def generate(path, episodes=200, seed=0, progress=True):
-    """Run the expert on episodes seed .. seed + episodes - 1 and write them atomically to path (.npz)."""
+    """Run the expert on episodes seed .. seed + episodes - 1 and write them atomically to path (.npz);
+    returns the final coverage of each episode."""
     from tqdm import tqdm
 
     path = pathlib.Path(path)
-    states, actions, ends, best = [], [], [], []
+    states, actions, ends, best, final = [], [], [], [], []
     for e in tqdm(range(episodes), desc=f"expert demonstrations -> {path}", unit="episode", disable=not progress):
-        s, a, cover = expert_episode(seed + e)
-        states.append(s), actions.append(a), best.append(cover)
+        s, a, top, last = expert_episode(seed + e)
+        states.append(s), actions.append(a), best.append(top), final.append(last)
         ends.append(sum(len(x) for x in states))
     state = np.concatenate(states)
     keypoint = np.stack([to_world(p, KEYPOINTS) for p in state[:, 2:]])
@@ -183,27 +187,37 @@ def generate(path, episodes=200, seed=0, progress=True):
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **{"data/state": state, "data/action": np.concatenate(actions), "data/keypoint": keypoint,
-                           "meta/episode_ends": np.array(ends), "meta/coverage": np.array(best),
-                           "meta/seed": np.array(seed)})
+                           "meta/episode_ends": np.array(ends), "meta/best_coverage": np.array(best),
+                           "meta/final_coverage": np.array(final), "meta/seed": np.array(seed)})
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
-    return np.array(best)
+    return np.array(final)
+
+
+@dataclasses.dataclass
+class Args:
+    episodes: int = 200
+    """episodes to record"""
+    seed: int = 0
+    """seed of the first episode (episode e starts from PushTEnv.reset(seed + e))"""
+    out: str = "data/pusht_expert.npz"
+    """dataset file"""
+
+
+def main(argv=None):
+    import cli
+
+    args = cli.parse(Args, argv, description=__doc__)
+    start = time.time()
+    final = generate(args.out, args.episodes, args.seed)
+    steps = len(np.load(args.out)["data/state"])
+    print(f"{len(final)} episodes, {steps} steps, in {time.time() - start:.0f} s: {100 * np.mean(final >= 0.90):.1f}% "
+          f"end with coverage >= 0.90 ({100 * np.mean(final > 0.95):.1f}% > 0.95); written {args.out}")
 
 
 if __name__ == "__main__":
-    import argparse
-    import time
-
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=200, help="episodes to record (default: 200)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode (default: 0)")
-    parser.add_argument("--out", default="data/pusht_expert.npz", help="dataset file (default: data/pusht_expert.npz)")
-    options = parser.parse_args()
-    start = time.time()
-    cover = generate(options.out, options.episodes, options.seed)
-    print(f"{len(cover)} episodes in {time.time() - start:.0f} s: {100 * np.mean(cover >= 0.90):.1f}% end with "
-          f"coverage >= 0.90; expert coverage score {100 * np.mean(np.clip(cover / 0.95, 0, 1)):.1f}%; {options.out}")
+    main()

@@ -1,0 +1,200 @@
+"""envs/pusht.py and envs/pusht_expert.py: coverage against hand-computed overlaps, the S^2 map, determinism,
+the replay loader on Diffusion Policy's layout, the generator's file, the expert, and the evaluation loop."""
+import json
+import pathlib
+import subprocess
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from envs import pusht
+from envs.pusht_expert import expert_episode, generate
+
+ROOT = pathlib.Path(__file__).parent.parent
+TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1"]
+
+
+def run(script, *args):
+    result = subprocess.run([sys.executable, script, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    if result.returncode:
+        raise AssertionError(f"{script} {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
+    return result.stdout
+
+
+def shifted_goal(dx, dy=0.0, dangle=0.0):
+    """The goal pose moved by (dx, dy) in the block's own frame and turned by dangle."""
+    x, y, angle = pusht.GOAL_POSE
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([x + c * dx - s * dy, y + s * dx + c * dy, angle + dangle])
+
+
+def test_coverage_on_the_goal_far_from_it_and_half_way():
+    assert pusht.coverage(pusht.GOAL_POSE) == pytest.approx(1.0, abs=1e-12)
+    assert pusht.coverage([60.0, 60.0, 0.0]) == 0.0
+    # slid 10 px along the bar: the bar keeps 110 x 30 of its 120 x 30, the stem 20 x 90 of its 30 x 90
+    assert pusht.coverage(shifted_goal(10.0)) == pytest.approx((110 * 30 + 20 * 90) / 6300, rel=1e-9)
+    # slid 10 px along the stem: the bar keeps 120 x 20, the stem 30 x 80, and the bar now covers 30 x 10 of the stem
+    assert pusht.coverage(shifted_goal(0.0, 10.0)) == pytest.approx((120 * 20 + 30 * 80 + 30 * 10) / 6300, rel=1e-9)
+    assert pusht.reward_of(0.95) == 1.0 and pusht.reward_of(0.475) == pytest.approx(0.5)
+
+
+def test_block_placed_on_the_goal_scores_one_in_the_simulator():
+    env = pusht.PushTEnv()
+    env.reset(options={"state": [30.0, 30.0, *pusht.GOAL_POSE]})
+    np.testing.assert_allclose(env.state[2:], pusht.GOAL_POSE, atol=1e-9)  # the pose is the body's origin
+    _, reward, terminated, _, info = env.step([30.0, 30.0])
+    assert info["coverage"] == pytest.approx(1.0, abs=1e-9) and reward == 1.0 and terminated
+    # the keypoints are the T's corners and centre of gravity at that pose
+    obs = pusht.state_observation(env.state)
+    np.testing.assert_allclose(obs[:18].reshape(9, 2), pusht.keypoints(pusht.GOAL_POSE), atol=1e-9)
+    np.testing.assert_allclose(obs[18:], [30.0, 30.0], atol=1e-9)
+
+
+def test_sphere_map_is_a_bijection_on_the_workspace():
+    grid = np.stack(np.meshgrid(np.linspace(0, 512, 101), np.linspace(0, 512, 101)), -1).reshape(-1, 2)
+    p = pusht.to_sphere(grid)
+    np.testing.assert_allclose(np.linalg.norm(p, axis=-1), 1.0, atol=1e-15)
+    np.testing.assert_allclose(pusht.to_plane(p), grid, atol=1e-9)
+    np.testing.assert_allclose(pusht.to_sphere(pusht.to_plane(p)), p, atol=1e-12)  # so one to one, and onto its cap
+    np.testing.assert_allclose(pusht.to_sphere([256.0, 256.0]), [0.0, 0.0, 1.0])
+    # the corners sit at polar angle 2 atan(1/sqrt 2), the edge midpoints at 2 atan(1/2): inside the upper hemisphere
+    np.testing.assert_allclose(np.arccos(pusht.to_sphere([[0.0, 0.0], [512.0, 512.0]])[:, 2]), 2 * np.arctan(2 ** -0.5))
+    np.testing.assert_allclose(np.arccos(pusht.to_sphere([512.0, 256.0])[2]), 2 * np.arctan(0.5))
+    assert p[:, 2].min() > 0.33
+    # a point of S^2 outside the cap maps to a target clipped to the workspace
+    np.testing.assert_allclose(pusht.to_plane([0.0, -0.6, -0.8]), [256.0, 0.0])
+
+
+def test_env_is_deterministic_for_a_seed_and_resets_as_diffusion_policy():
+    actions = np.random.default_rng(0).uniform(0, 512, (40, 2))
+
+    def run(seed):
+        env = pusht.PushTEnv()
+        env.reset(seed=seed)
+        return np.stack([env.step(a)[0] for a in actions])
+
+    np.testing.assert_array_equal(run(7), run(7))
+    assert not np.allclose(run(7), run(8))
+    rs = np.random.RandomState(7)
+    expected = [rs.randint(50, 450), rs.randint(50, 450), rs.randint(100, 400), rs.randint(100, 400),
+                rs.randn() * 2 * np.pi - np.pi]
+    env = pusht.PushTEnv()
+    env.reset(seed=7)
+    np.testing.assert_allclose(env.state[2:], expected[2:], atol=1e-9)  # the agent has moved for 10 ms already
+
+
+def test_image_observation_shows_the_goal_and_image_training_is_refused_by_name():
+    env = pusht.PushTEnv(obs_type="image")
+    obs, _ = env.reset(options={"state": [60.0, 60.0, 400.0, 100.0, 0.0]})
+    assert obs["image"].shape == (96, 96, 3) and obs["image"].dtype == np.uint8
+    gx, gy = (pusht.to_world(pusht.GOAL_POSE, np.array([0.0, 45.0])) * 96 / 512).astype(int)
+    assert tuple(obs["image"][gy, gx]) == (144, 238, 144)  # green goal at its centre of gravity
+    assert tuple(obs["image"][int(60 * 96 / 512), int(60 * 96 / 512)]) == (65, 105, 225)  # blue agent
+    with pytest.raises(ValueError, match="pusht_obs='image' needs the ResNet-18"):
+        pusht.training_data(types.SimpleNamespace(pusht_obs="image", pusht_data="x.npz"))
+
+
+def test_windows_pad_within_each_episode():
+    obs = np.arange(7, dtype=float)[:, None]  # step k observes k
+    o, a = pusht.windows(obs, obs * 10, np.array([3, 7]), obs_horizon=2, horizon=3)
+    np.testing.assert_array_equal(o[:, :, 0], [[0, 0], [0, 1], [1, 2], [3, 3], [3, 4], [4, 5], [5, 6]])
+    np.testing.assert_array_equal(a[:, :, 0], [[0, 10, 20], [10, 20, 20], [20, 20, 20], [30, 40, 50],
+                                               [40, 50, 60], [50, 60, 60], [60, 60, 60]])
+
+
+def test_zarr_loader_reads_diffusion_policys_layout(tmp_path):
+    zarr = pytest.importorskip("zarr")
+    rng = np.random.default_rng(0)
+    state, action = rng.uniform(0, 512, (9, 5)), rng.uniform(0, 512, (9, 2))
+    root = zarr.open_group(str(tmp_path / "replay.zarr"), mode="w", zarr_format=2)
+    root.create_array("data/state", data=state.astype(np.float32))
+    root.create_array("data/action", data=action.astype(np.float32))
+    root.create_array("data/keypoint", data=np.zeros((9, 9, 2), np.float32))
+    root.create_array("meta/episode_ends", data=np.array([4, 9]))
+    data = pusht.load_replay(tmp_path / "replay.zarr")
+    np.testing.assert_allclose(data["state"], state.astype(np.float32))
+    np.testing.assert_allclose(data["action"], action.astype(np.float32))
+    np.testing.assert_array_equal(data["episode_ends"], [4, 9])
+    obs, chunks = pusht.training_data(types.SimpleNamespace(pusht_data=str(tmp_path / "replay.zarr")))
+    assert obs.shape == (9, 2, 20) and chunks.shape == (9, 16, 3)
+    np.testing.assert_allclose(pusht.to_plane(chunks[4, 0]), action[4].astype(np.float32), atol=1e-9)  # a new episode
+    broken = zarr.open_group(str(tmp_path / "broken.zarr"), mode="w", zarr_format=2)
+    broken.create_array("data/state", data=state)
+    with pytest.raises(ValueError, match="broken.zarr has no 'data/action'"):
+        pusht.load_replay(tmp_path / "broken.zarr")
+    with pytest.raises(FileNotFoundError, match="python envs/pusht_expert.py --out"):
+        pusht.load_replay(tmp_path / "missing.npz")
+
+
+def test_generator_file_round_trips_and_replays_in_the_simulator(tmp_path, monkeypatch):
+    path = tmp_path / "demos.npz"
+    final = generate(path, episodes=2, seed=3, progress=False)
+    assert [p.name for p in tmp_path.iterdir()] == ["demos.npz"]
+    data = pusht.load_replay(path)
+    ends = data["episode_ends"]
+    assert len(ends) == 2 and final.min() > 0.9
+    # re-running the recorded targets from the recorded first state reproduces every recorded state
+    env = pusht.PushTEnv()
+    env.reset(seed=4)
+    for k in range(ends[0], ends[1]):
+        np.testing.assert_allclose(env.state, data["state"][k], atol=1e-9)
+        env.step(data["action"][k])
+    with np.load(path) as raw:
+        np.testing.assert_allclose(raw["data/keypoint"][5], pusht.keypoints(data["state"][5, 2:]))
+    # a crash while writing leaves the old file whole and no temporary file behind
+    monkeypatch.setattr(np, "savez", lambda f, **arrays: (f.write(b"partial"), 1 / 0))
+    with pytest.raises(ZeroDivisionError):
+        generate(path, episodes=1, seed=0, progress=False)
+    assert [p.name for p in tmp_path.iterdir()] == ["demos.npz"] and len(pusht.load_replay(path)["state"]) == ends[1]
+
+
+def test_expert_reaches_high_coverage_and_pushes_in_more_than_one_way():
+    states, actions, best, final = expert_episode(0)
+    assert best > 0.95 and final > 0.95 and len(states) < 300
+    # the same initial state pushed in other styles: other paths of the agent
+    others = [expert_episode(3, style_seed=s)[1][:60] for s in range(4)]
+    gaps = [np.abs(others[0][:len(b)] - b[:len(others[0])]).max() for b in others[1:]]
+    assert max(gaps) > 50
+
+
+def test_evaluate_runs_the_episodes_in_lock_step():
+    shapes = []
+
+    def stay(obs):  # command the agent's own position: nothing moves, so each score is the initial reward
+        shapes.append(obs.shape)
+        return np.repeat(pusht.to_sphere(obs[:, -1, 18:20])[:, None], pusht.Tp, 1)
+
+    scores = pusht.evaluate(stay, types.SimpleNamespace(episodes=3))
+    initial = [pusht.reward_of(pusht.PushTEnv().reset(seed=pusht.EVAL_SEED + i)[1]["coverage"]) for i in range(3)]
+    assert scores["per_episode"] == pytest.approx(initial, abs=1e-3)
+    assert scores["coverage"] == pytest.approx(100 * np.mean(scores["per_episode"]))
+    assert shapes[0] == (3, 2, 20) and len(shapes) == 300 // 8 + 1 and scores["first_episode"].shape == (301, 5)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("pusht") / "demos.npz"
+    generate(path, episodes=2, seed=0, progress=False)
+    return path
+
+
+def test_train_then_eval_on_pusht(tmp_path, demos):
+    run("train.py", "--task", "pusht", "--method", "rmfp-v", "--pusht-data", str(demos), "--max-steps", "3",
+        *TINY, "--out", str(tmp_path))
+    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "2", "--episodes", "2", "--threads", "1")
+    assert "(pusht, step 3)" in out and "RMF-v" in out and "NFE 2" in out
+    results = json.loads((tmp_path / "eval.json").read_text())["results"]
+    assert [r["nfe"] for r in results] == [1, 2] and all(len(r["per_episode"]) == 2 for r in results)
+    assert all(r["coverage"] == pytest.approx(100 * np.mean(r["per_episode"])) for r in results)
+    assert (tmp_path / "eval.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_pusht_table_benchmark_runs_end_to_end(tmp_path, demos):
+    out = run("benchmarks/pusht_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "rdp-x",
+              "--data", str(demos), "--epochs", "1", "--episodes", "2", "--jobs", "2", "--", *TINY, "--max-steps", "2")
+    assert "Table II" in out and "RFM " in out and "(67.9)" in out and "(73.1)" in out and "Expert" in out
+    table = json.loads((tmp_path / "table" / "table.json").read_text())
+    assert set(table["table"]) == {"rfmp", "rdp-x"} and len(table["table"]["rfmp"]) == 4
+    assert table["expert"] > 90 and table["steps"] == {"rfmp": 2, "rdp-x": 2}
