@@ -3,7 +3,7 @@
 Rebuilds the policy from the checkpoint alone (the newest runs/*/ckpt.pt by default), rolls it out on
 its task with each NFE budget, prints the scores in the layout of the paper's table for the task,
 writes them as JSON and saves a picture of the rollouts (for LASA the paper's Fig. 1; for Push-T
-frames of the first episode at each NFE).
+frames of the first episode at each NFE, and a GIF of it at the last NFE beside the picture).
 """
 import dataclasses
 import json

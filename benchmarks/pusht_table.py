@@ -75,8 +75,9 @@ def train_and_eval(folder, method, args, epochs, extra):
         subprocess.run(train_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
         times["train_s"] = time.time() - start
         start = time.time()
-        subprocess.run([sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), "--nfe", *map(str, NFES),
-                        "--episodes", str(args.episodes), "--threads", "1"], cwd=ROOT, stdout=log, stderr=log, check=True)
+        eval_cmd = [sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), "--nfe", *map(str, NFES),
+                    "--episodes", str(args.episodes), "--threads", "1"]
+        subprocess.run(eval_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
         times["eval_s"] = time.time() - start
         (folder / "times.json").write_text(json.dumps(times))
     elif (folder / "times.json").exists():

@@ -123,7 +123,8 @@ class PushTEnv(gymnasium.Env):
     def __init__(self, obs_type="state", render_size=96, max_steps=EVAL_STEPS):
         if obs_type not in ("state", "image"):
             raise ValueError(f"obs_type must be 'state' or 'image', got {obs_type!r}")
-        self.obs_type, self.render_size, self.max_steps, self.render_mode = obs_type, render_size, max_steps, "rgb_array"
+        self.obs_type, self.render_size, self.max_steps = obs_type, render_size, max_steps
+        self.render_mode = "rgb_array"
         box = gymnasium.spaces.Box(0, WORKSPACE, (2,), np.float64)
         self.action_space = box
         if obs_type == "state":
@@ -305,7 +306,8 @@ def table(name, results):
 
 
 def save_figure(results, path, title):
-    """Frames of the first evaluation episode at each NFE (every 20 steps), one row per NFE."""
+    """Frames of the first evaluation episode at each NFE (every 20 steps), one row per NFE, at path;
+    and that episode at the last NFE as an animated GIF (every second step, at 5 frames/s) beside it."""
     frames = [r["first_episode"][::20] for r in results]
     width = max(len(f) for f in frames)
     size = 128
@@ -315,3 +317,5 @@ def save_figure(results, path, title):
             canvas[row * size:(row + 1) * size, col * size:(col + 1) * size] = render_state(state, size)
     from PIL import Image
     Image.fromarray(canvas).save(path)
+    video = [Image.fromarray(render_state(state, size)) for state in results[-1]["first_episode"][::2]]
+    video[0].save(pathlib.Path(path).with_suffix(".gif"), save_all=True, append_images=video[1:], duration=200)

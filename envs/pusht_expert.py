@@ -41,7 +41,7 @@ import shapely
 if __name__ == "__main__":
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
-from envs.pusht import (AGENT_RADIUS, CENTRE_OF_GRAVITY, GOAL_POSE, KEYPOINTS, OUTLINE, PushTEnv, to_world)  # noqa: E402
+from envs.pusht import AGENT_RADIUS, CENTRE_OF_GRAVITY, GOAL_POSE, KEYPOINTS, OUTLINE, PushTEnv, to_world  # noqa: E402
 
 MOMENT = 3000.0  # the T's moment of inertia about its centre of gravity in PushTEnv (twice the bar's)
 APPROACH, NAV_RADIUS, MAX_MOVE, MARGIN = 25.0, 105.0, 55.0, 20.0

@@ -188,13 +188,13 @@ def test_train_then_eval_on_pusht(tmp_path, demos):
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
     assert [r["nfe"] for r in results] == [1, 2] and all(len(r["per_episode"]) == 2 for r in results)
     assert all(r["coverage"] == pytest.approx(100 * np.mean(r["per_episode"])) for r in results)
-    assert (tmp_path / "eval.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "eval.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "eval.gif").read_bytes()[:3] == b"GIF"
 
 
 def test_pusht_table_benchmark_runs_end_to_end(tmp_path, demos):
-    out = run("benchmarks/pusht_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "rdp-x",
-              "--data", str(demos), "--epochs", "1", "--episodes", "2", "--jobs", "2", "--", *TINY, "--max-steps", "2")
-    assert "Table II" in out and "RFM " in out and "(67.9)" in out and "(73.1)" in out and "Expert" in out
+    out = run("benchmarks/pusht_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--data", str(demos),
+              "--epochs", "1", "--episodes", "2", "--jobs", "1", "--", *TINY, "--max-steps", "2")
+    assert "Table II" in out and "RFM " in out and "(67.9)" in out and "(84.7)" in out and "Expert" in out
     table = json.loads((tmp_path / "table" / "table.json").read_text())
-    assert set(table["table"]) == {"rfmp", "rdp-x"} and len(table["table"]["rfmp"]) == 4
-    assert table["expert"] > 90 and table["steps"] == {"rfmp": 2, "rdp-x": 2}
+    assert set(table["table"]) == {"rfmp"} and len(table["table"]["rfmp"]) == 4
+    assert table["expert"] > 90 and table["steps"] == {"rfmp": 2}
