@@ -10,11 +10,14 @@ free corridor for the agent (a 15-pixel disc sliding in along the normal does no
 push into the block at contact c along d gives the free block the twist (d, (c - cog) x d / I) per
 unit impulse (mass 1, moment I; space damping 0 keeps no velocity between physics steps), so the
 expert scores each contact by the cosine between that twist and e, less a cost for the distance the
-agent must travel to reach it, and keeps its current contact unless another scores clearly better.
-To reach a new contact the agent goes to a point 25 pixels outside it along the normal, around the
-block on a circle of radius 105 about its centre of gravity when the straight way is blocked; then it
-pushes: the target sits inside the block, `depth` pixels past the contact, which the PD law turns into
-a pushing speed of about 5 depth pixels/s; depth shrinks with the error, so the last pushes are fine.
+agent must travel to reach it (contacts whose approach point lies outside the workspace are out), and
+keeps its current contact unless another scores clearly better. To reach a new contact the agent
+backs off along the old contact's normal, then goes to a point 25 pixels outside the new one along its
+normal, first out to and then round a circle of radius 105 about the block's centre of gravity when
+the straight way is blocked (a contact it does not get closer to in 15 steps is set aside for a while,
+with its neighbours, and the next way round is the other one); then it pushes: the target sits inside
+the block, `depth` pixels past the contact, which the PD law turns into a pushing speed of about
+5 depth pixels/s (k_p / k_v = 5 per second); depth shrinks with the error, so the last pushes are fine.
 The episode ends at coverage > 0.95 (the environment's success) or after 300 steps.
 
 Several ways of pushing: each episode draws a style from its seed: which way round the block the agent
@@ -105,10 +108,11 @@ class Expert:
         near = np.flatnonzero(score > score[best] - 0.03)
         if self.contact is None or score[self.contact] < score[best] - 0.25 or score[self.contact] < 0.2:
             if self.contact is not None and self.mode == "push":  # back off along the old normal first
-                self.retreat = np.clip(approach[self.contact], MARGIN, 512 - MARGIN)
+                self.retreat, self.retreat_steps = np.clip(approach[self.contact], MARGIN, 512 - MARGIN), 10
             self.contact, self.mode, self.stalled = int(self.rng.choice(near)), "travel", []
         if self.retreat is not None:
-            if np.linalg.norm(self.retreat - agent) > 6:
+            self.retreat_steps -= 1
+            if np.linalg.norm(self.retreat - agent) > 6 and self.retreat_steps > 0:
                 return self.retreat
             self.retreat = None
         k = self.contact
