@@ -13,9 +13,7 @@ It is written atomically: to a temporary file in the same folder, then renamed o
 
 Exports: METHODS, PAPER_NAMES, make_method, Normalizer, Policy, save_checkpoint, load_checkpoint, policy_from_checkpoint.
 """
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 import torch
@@ -23,6 +21,7 @@ import torch
 import rdp
 import rfmp
 import rmfp
+from atomic import write_atomically
 from manifolds import Power, make_prior, manifold_from_repr
 from nets import PolicyNet, StateEncoder
 
@@ -91,18 +90,7 @@ class Policy:
 
 def save_checkpoint(path, checkpoint):
     """torch.save to a temporary file beside `path`, flushed to disk, then renamed onto `path`."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save({"format": FORMAT, **checkpoint}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomically(path, lambda f: torch.save({"format": FORMAT, **checkpoint}, f))
 
 
 def load_checkpoint(path):

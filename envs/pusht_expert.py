@@ -32,10 +32,8 @@ Episode e starts from PushTEnv.reset(seed = seed + e); evaluation seeds start at
 Exports: Expert, expert_episode, generate, Args, main.
 """
 import dataclasses
-import os
 import pathlib
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -44,6 +42,7 @@ import shapely
 if __name__ == "__main__":
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from atomic import write_atomically  # noqa: E402
 from envs.pusht import AGENT_RADIUS, CENTRE_OF_GRAVITY, GOAL_POSE, KEYPOINTS, OUTLINE, PushTEnv, to_world  # noqa: E402
 
 MOMENT = 3000.0  # the T's moment of inertia about its centre of gravity in PushTEnv (twice the bar's)
@@ -186,19 +185,10 @@ def generate(path, episodes=200, seed=0, progress=True):
         ends.append(sum(len(x) for x in states))
     state = np.concatenate(states)
     keypoint = np.stack([to_world(p, KEYPOINTS) for p in state[:, 2:]])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp.npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **{"data/state": state, "data/action": np.concatenate(actions), "data/keypoint": keypoint,
-                           "meta/episode_ends": np.array(ends), "meta/best_coverage": np.array(best),
-                           "meta/final_coverage": np.array(final), "meta/seed": np.array(seed)})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomically(path, lambda f: np.savez(f, **{
+        "data/state": state, "data/action": np.concatenate(actions), "data/keypoint": keypoint,
+        "meta/episode_ends": np.array(ends), "meta/best_coverage": np.array(best),
+        "meta/final_coverage": np.array(final), "meta/seed": np.array(seed)}))
     return np.array(final)
 
 
