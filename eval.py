@@ -37,7 +37,9 @@ class Args:
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
     episodes: int = 0
-    """evaluation episodes on pusht (0: the protocol's 50)"""
+    """evaluation episodes on pusht, toolhang and transport (0: the protocol's 50)"""
+    horizon: int = 0
+    """steps per episode on toolhang and transport (0: the protocol's 700); shorter for quick looks only"""
 
 
 def newest_checkpoint():
@@ -78,7 +80,7 @@ def main(argv=None):
     config = checkpoint["config"]
     policy = policy_from_checkpoint(checkpoint, ema=not args.raw)
     task = envs.load(config["task"])
-    task_args = types.SimpleNamespace(**config, episodes=args.episodes)  # what evaluate() reads, e.g. .shape
+    task_args = types.SimpleNamespace(**config, episodes=args.episodes, horizon=args.horizon)  # what evaluate() reads, e.g. .shape
     results = []
     for nfe in tqdm(args.nfe, desc="rollouts per NFE", leave=False):
         generator = torch.Generator().manual_seed(args.seed)

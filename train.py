@@ -1,5 +1,5 @@
-"""Train a policy on a benchmark: python train.py --task lasa|pusht [--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp]
-[--shape WShape] [--pusht-data FILE] [--epochs N] [--seed S] [--out DIR] [--resume];
+"""Train a policy on a benchmark: python train.py --task lasa|pusht|toolhang|transport [--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp]
+[--shape WShape] [--pusht-data FILE] [--robomimic-data FILE.hdf5] [--epochs N] [--seed S] [--out DIR] [--resume];
 python train.py --help lists every option.
 
 AdamW with a linear warm-up then cosine decay (Sec. III-C); an exponential moving average (EMA) of the
@@ -43,7 +43,7 @@ class NetArgs:
 @dataclasses.dataclass
 class Args:
     task: str = "lasa"
-    """benchmark to train on: lasa (spherical LASA) or pusht (spherical Push-T)"""
+    """benchmark to train on: lasa (spherical LASA), pusht (spherical Push-T), toolhang or transport (Robomimic)"""
     method: str = "rmfp-x1"
     """rmfp-x1 (endpoint head), rmfp-v (velocity head), or a baseline: rfmp, rdp-eps, rdp-x, dp"""
     shape: str = "WShape"
@@ -53,8 +53,13 @@ class Args:
     or Diffusion Policy's pusht_cchi_v7_replay.zarr"""
     pusht_obs: str = "state"
     """Push-T observation: state (9 block keypoints and the agent position); image needs the ResNet-18 encoder"""
+    robomimic_data: str = ""
+    """Robomimic demonstrations, an hdf5 file in robomimic's layout (theirs or our expert's); default
+    data/<task>_expert.hdf5, recorded by the scripted expert on first use"""
+    robomimic_obs: str = "state"
+    """Robomimic observation: state (robomimic's low-dimensional keys) or image (adds their cameras)"""
     epochs: int = 0
-    """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht)"""
+    """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht, 50 on robomimic)"""
     batch_size: int = 64
     """chunks per gradient step"""
     lr: float = 3e-3

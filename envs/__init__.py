@@ -6,14 +6,17 @@
     evaluate(policy, args) -> dict    closed-loop scores of policy(obs (B, To, obs_dim)) -> (B, Tp, D)
     table(name, results), save_figure(results, path, title)   optional: eval.py's printout and picture
 
-`load(task)` imports the module of a --task name, so that one benchmark's simulator is not needed by another.
+`load(task)` imports the module of a --task name, so that one benchmark's simulator is not needed by another;
+a module that serves several tasks (robomimic.py: toolhang, transport) gives each its interface by for_task(task).
 """
 import importlib
 
-TASKS = ("lasa", "pusht")
+TASKS = ("lasa", "pusht", "toolhang", "transport")
+MODULES = {"toolhang": "robomimic", "transport": "robomimic"}  # tasks that share a module
 
 
 def load(task):
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
-    return importlib.import_module(f"envs.{task}")
+    module = importlib.import_module(f"envs.{MODULES.get(task, task)}")
+    return module.for_task(task) if hasattr(module, "for_task") else module

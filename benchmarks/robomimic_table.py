@@ -1,0 +1,152 @@
+"""Tables IV and V of the paper: Robomimic Tool Hang (IV) and Transport (V), success rate (%) at NFE 1, 2, 5 and 10.
+
+    python benchmarks/robomimic_table.py --task transport|toolhang [--episodes 50] [--demos 50] [--jobs N]
+        [--out runs/<task>_table] [-- extra train.py options]
+
+Records the scripted expert's demonstrations if the dataset file is missing (envs/robomimic_expert.py; --data
+takes robomimic's own hdf5 instead), trains dp, rfmp, rmfp-v and rmfp-x1 on them with train.py (seeded; finished
+runs are kept, unfinished ones resume), evaluates every run with eval.py on the evaluation episodes (seeds
+100000 + i, 700 steps) and prints the table beside the paper's numbers, with the expert's success rate on its
+own recording as the ceiling. State observations (the paper's Transport row is from cameras and state; see the
+README). Runs go to --jobs parallel processes of one torch thread each. Writes table.json to the output folder.
+"""
+import concurrent.futures
+import dataclasses
+import json
+import pathlib
+import subprocess
+import sys
+import time
+
+import h5py
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import cli  # noqa: E402
+from envs import robomimic  # noqa: E402
+from policy import PAPER_NAMES  # noqa: E402
+
+NFES = (1, 2, 5, 10)
+PAPER = {  # success rate (%) at NFE 1, 2, 5, 10
+    "toolhang": {"dp": [0.0, 46.0, 64.0, 74.0], "rfmp": [60.0, 60.0, 60.0, 64.0],
+                 "rmfp-v": [64.0, 76.0, 72.0, 74.0], "rmfp-x1": [48.0, 52.0, 60.0, 74.0]},  # Table IV
+    "transport": {"dp": [0.0, 82.0, 96.0, 82.0], "rfmp": [94.0, 86.0, 88.0, 86.0],
+                  "rmfp-v": [90.0, 92.0, 92.0, 92.0], "rmfp-x1": [94.0, 90.0, 92.0, 90.0]},  # Table V
+}
+TABLE_NAME = {"toolhang": "Table IV, Robomimic Tool Hang", "transport": "Table V, Robomimic Transport"}
+
+
+@dataclasses.dataclass
+class Args:
+    task: str = "transport"
+    """transport (Table V) or toolhang (Table IV)"""
+    out: str = ""
+    """folder of the runs and table.json; default runs/<task>_table"""
+    methods: tuple[str, ...] = ("dp", "rfmp", "rmfp-v", "rmfp-x1")
+    """methods to train and compare"""
+    data: str = ""
+    """demonstrations, robomimic hdf5; default data/<task>_expert.hdf5, recorded by the expert if missing"""
+    demos: int = 50
+    """expert episodes to record when the dataset file is missing"""
+    seed: int = 0
+    """seed of every run"""
+    epochs: int = 0
+    """epochs per run (0: the task's default)"""
+    episodes: int = 50
+    """evaluation episodes per NFE (the protocol's 50)"""
+    horizon: int = 0
+    """steps per evaluation episode (0: the protocol's 700); shorter for quick looks only"""
+    jobs: int = 1
+    """parallel train-and-evaluate processes"""
+
+
+def train_and_eval(folder, method, args, data, epochs, extra):
+    """Train (or resume, or keep) one run, then evaluate it at every NFE; returns its eval JSON and wall times."""
+    folder.mkdir(parents=True, exist_ok=True)
+    log = open(folder / "log.txt", "a")
+    scores, times = folder / "eval.json", {}
+    done = scores.exists() and json.loads(scores.read_text())["config"]["epochs"] == epochs
+    if not done:
+        train_cmd = [sys.executable, "train.py", "--task", args.task, "--method", method, "--robomimic-data", str(data),
+                     "--seed", str(args.seed), "--epochs", str(epochs), "--threads", "1", "--out", str(folder), *extra]
+        if (folder / "ckpt.pt").exists():
+            train_cmd.append("--resume")
+        start = time.time()
+        subprocess.run(train_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
+        times["train_s"] = time.time() - start
+        start = time.time()
+        eval_cmd = [sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), "--nfe", *map(str, NFES),
+                    "--episodes", str(args.episodes), "--horizon", str(args.horizon), "--threads", "1"]
+        subprocess.run(eval_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
+        times["eval_s"] = time.time() - start
+        (folder / "times.json").write_text(json.dumps(times))
+    elif (folder / "times.json").exists():
+        times = json.loads((folder / "times.json").read_text())
+    return json.loads(scores.read_text()), times
+
+
+def expert_ceiling(data):
+    """The expert's success rate (%) on its own recording, from the dataset's attributes (None for other files)."""
+    with h5py.File(data, "r") as h5:
+        attrs = h5["data"].attrs
+        if "expert_episodes" not in attrs:
+            return None
+        return 100.0 * int(attrs["expert_successes"]) / int(attrs["expert_episodes"])
+
+
+def format_table(task, table, ceiling):
+    cell = "| {:>5} {:<7}"
+    lines = ["Method    " + "".join(f"| NFE {n:<10}" for n in NFES),
+             "          " + "".join(cell.format("ours", "(paper)") for _ in NFES)]
+    for method, row in table.items():
+        paper = PAPER[task].get(method, [float("nan")] * len(NFES))
+        lines.append(f"{PAPER_NAMES.get(method, method):<10}" + "".join(
+            cell.format(f"{c:.1f}", f"({p:.1f})") for c, p in zip(row, paper)))
+    if ceiling is not None:
+        lines.append(f"{'Expert':<10}" + "".join(cell.format(f"{ceiling:.1f}", "") for _ in NFES))
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    split = argv.index("--") if "--" in argv else len(argv)
+    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
+    if args.task not in robomimic.TASKS:
+        raise SystemExit(f"--task must be one of {', '.join(robomimic.TASKS)}, got {args.task!r}")
+    epochs = args.epochs or robomimic.EPOCHS
+    data = ROOT / (args.data or robomimic.default_data(args.task))
+    start = time.time()
+    if not data.exists():
+        from envs.robomimic_expert import generate
+        generate(args.task, data, episodes=args.demos)
+    out = ROOT / (args.out or f"runs/{args.task}_table")
+    order = sorted(args.methods, key=lambda m: not m.startswith("rmfp"))  # the slowest runs first
+    runs, times = {}, {}
+    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
+        futures = {pool.submit(train_and_eval, out / f"{m}-seed{args.seed}", m, args, data, epochs, extra): m
+                   for m in order}
+        for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
+            method = futures[future]
+            runs[method], times[method] = future.result()
+            print(f"[{i}/{len(order)}] {method} done ({time.time() - start:.0f} s)", flush=True)
+    table = {m: [r["success"] for r in runs[m]["results"]] for m in args.methods}
+    ceiling = expert_ceiling(data)
+    steps = {m: runs[m]["step"] for m in args.methods}
+    horizon = args.horizon or robomimic.HORIZON
+    print(f"\n{TABLE_NAME[args.task]}, state observations, success rate (%) over {args.episodes} episodes of at most "
+          f"{horizon} steps, {epochs} epochs per run ({', '.join(f'{PAPER_NAMES.get(m, m)} {s} steps' for m, s in steps.items())}), "
+          f"seed {args.seed} ({time.time() - start:.0f} s); ours, paper's in brackets"
+          + ("; the expert on its recording:" if ceiling is not None else ":") + "\n" + format_table(args.task, table, ceiling))
+    for m in args.methods:
+        if times[m]:
+            print(f"  {PAPER_NAMES.get(m, m)}: train {times[m]['train_s']:.0f} s, eval {times[m]['eval_s']:.0f} s")
+    (out / "table.json").write_text(json.dumps({"task": args.task, "epochs": epochs, "seed": args.seed,
+                                                "episodes": args.episodes, "horizon": horizon, "nfe": NFES,
+                                                "table": table, "paper": PAPER[args.task], "expert": ceiling,
+                                                "steps": steps, "times": times}, indent=2))
+    print(f"written: {out / 'table.json'}")
+
+
+if __name__ == "__main__":
+    cli.run(main)

@@ -1,0 +1,287 @@
+"""Scripted experts for Robomimic Transport and Tool Hang, and the offline generator of their demonstrations.
+
+    python envs/robomimic_expert.py --task transport|toolhang [--episodes 20] [--seed 0] [--out FILE] [--cameras]
+
+The robomimic human datasets cannot be downloaded here, so the experts read the privileged simulator state (object
+poses) and drive each arm through waypoints with the environment's own operational-space controller: at every step
+an arm asks for the pose delta to its current waypoint, the position part clipped to the controller's 5 cm and the
+rotation part (the axis-angle of R_target R_current^T) to its 0.5 rad, and the gripper command of the waypoint
+(-1 open, +1 closed). The gripper points down and turns about the vertical only (its yaw), so that its fingers close
+across the handle it grasps. A script is one Python generator per arm yielding actions; an arm whose generator
+has ended holds its pose. The arms meet through flags (the handover).
+
+Transport (both arms, 14-D): robot1 (the far table) picks the trash cube out of the target bin and drops it in the
+trash bin, then waits at the handover point; meanwhile robot0 lifts the lid off the start bin and sets it down on
+its table, grasps the hammer's handle a little off its centre, lifts it, turns it so the handle points along +y,
+and holds it over the gap between the tables; robot1 grasps the other end of the handle, robot0 lets go, and robot1
+carries the hammer over the target bin and drops it. Tool Hang: no expert yet (see `toolhang_script`).
+
+Demonstrations follow robomimic: at each step the observation before the step, the action, reward, done (1 at
+success) and the flattened MuJoCo state; an episode ends 10 steps after the task first succeeds, or at 700
+steps. Episode e starts from RobomimicEnv.reset(seed + e); each draws a small style (waypoint heights and grasp
+offsets) from its seed, so demonstrations of one scene differ. Written atomically in robomimic's hdf5 layout,
+with only the successful episodes unless --keep-failures.
+
+Exports: Arm, transport_script, toolhang_script, expert_episode, generate, Args, main.
+"""
+import dataclasses
+import pathlib
+import sys
+import time
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+from envs.robomimic import HORIZON, TASKS, RobomimicEnv, camera_keys, env_args, state_keys, write_hdf5  # noqa: E402
+
+POS_STEP, ROT_STEP = 0.05, 0.5  # the controller's output_max: metres and radians per unit of action
+OPEN, CLOSED = -1.0, 1.0
+
+
+def yaw_rotation(yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class Arm:
+    """One arm through its OSC controller: pose() of its grip site, action(target, yaw, grip) -> (7,)."""
+
+    def __init__(self, env, index):
+        self.controller = env.env.robots[index].part_controllers["right"]
+        _, start = self.pose()
+        x = start[:, 0] * [1, 1, 0]  # the finger-closing axis of the reset pose, made horizontal
+        x /= np.linalg.norm(x)
+        self.down = np.stack([x, np.cross([0.0, 0.0, -1.0], x), [0.0, 0.0, -1.0]], 1)  # yaw 0: fingers close along x
+        self.grip, self.target = OPEN, None
+
+    def pose(self):
+        self.controller.update(force=True)
+        return self.controller.ref_pos.copy(), self.controller.ref_ori_mat.copy()
+
+    def rotation(self, yaw):
+        return yaw_rotation(yaw) @ self.down
+
+    def closing_yaw(self, direction, reference=0.0):
+        """The yaw (nearest to reference, modulo pi) at which the fingers close along a horizontal direction."""
+        yaw = np.arctan2(direction[1], direction[0]) - np.arctan2(self.down[1, 0], self.down[0, 0])
+        return reference + (yaw - reference + np.pi / 2) % np.pi - np.pi / 2
+
+    def action(self, target, yaw, grip):
+        position, rotation = self.pose()
+        delta = np.asarray(target, float) - position
+        delta *= min(1.0, POS_STEP / (np.linalg.norm(delta) + 1e-12))
+        turn = Rotation.from_matrix(self.rotation(yaw) @ rotation.T).as_rotvec()
+        turn *= min(1.0, ROT_STEP / (np.linalg.norm(turn) + 1e-12))
+        self.grip, self.target = grip, (np.asarray(target, float), yaw)
+        return np.concatenate([delta / POS_STEP, turn / ROT_STEP, [grip]])
+
+    def error(self, target, yaw):
+        position, rotation = self.pose()
+        angle = Rotation.from_matrix(self.rotation(yaw) @ rotation.T).magnitude()
+        return np.linalg.norm(np.asarray(target, float) - position), angle
+
+    def move(self, target, yaw, grip, tolerance=0.01, max_steps=120):
+        """Yield actions towards a waypoint (target may be a callable, re-read every step) until within tolerance."""
+        for _ in range(max_steps):
+            goal = target() if callable(target) else target
+            distance, angle = self.error(goal, yaw)
+            if distance < tolerance and angle < 0.05:
+                return
+            yield self.action(goal, yaw, grip)
+
+    def hold(self, target, yaw, grip, steps):
+        for _ in range(steps):
+            yield self.action(target() if callable(target) else target, yaw, grip)
+
+    def stay(self):
+        if self.target is None:
+            position, _ = self.pose()
+            self.target = (position, 0.0)
+        return self.action(*self.target, self.grip)
+
+
+def transport_script(env, rng):
+    """The two arms' generators for TwoArmTransport (see the module docstring)."""
+    transport = env.env.transport
+    arm0, arm1 = Arm(env, 0), Arm(env, 1)
+    flags = {"holding": False, "grasped": False, "released": False}
+    lift = 1.12 + rng.uniform(-0.02, 0.02)
+    def head_side():  # +1 when the hammer's head lies towards robot1 along the handle, -1 towards robot0
+        head = env.env.sim.data.geom_xpos[env.env.sim.model.geom_name2id("payload_head")]
+        return np.sign(np.dot(head - transport.payload_pos, handle_axis()))
+
+    # the hands 12 to 14 cm apart along the handle (towards robot1 positive), each about 0.75 m from its base; robot1,
+    # which carries the hammer alone, holds it nearer its centre of mass when the heavy head is on robot0's side
+    handover = np.array([0.0, -0.07, 1.05 + rng.uniform(-0.01, 0.01)])
+    grasp0, grasp1 = -0.07, 0.07
+
+    def handle_axis():
+        axis = Rotation.from_quat(transport.payload_quat).as_matrix()[:, 2]  # the hammer's handle: its local z
+        return axis if axis[1] > 0 else -axis  # pointing at robot1
+
+    def on_handle(t):
+        return lambda: transport.payload_pos + t * handle_axis()
+
+    if head_side() < 0:
+        handover[1], grasp0, grasp1 = -0.06, -0.085, 0.035
+
+    def robot0():
+        handle = transport.lid_handle_pos.copy()
+        yaw = arm0.closing_yaw(Rotation.from_quat(transport.lid_handle_quat).as_matrix()[:, 0])
+        yield from arm0.move(handle + [0, 0, 0.08], yaw, OPEN)
+        yield from arm0.move(handle + [0, 0, 0.003], yaw, OPEN, tolerance=0.006)
+        yield from arm0.hold(handle, yaw, CLOSED, 12)
+        yield from arm0.move(handle + [0, 0, lift - handle[2]], yaw, CLOSED, tolerance=0.02)
+        place = np.array([-0.2 + rng.uniform(-0.02, 0.02), transport.lid_handle_pos[1], 0.86])
+        yield from arm0.move(place + [0, 0, lift - place[2]], yaw, CLOSED, tolerance=0.02)
+        yield from arm0.move(place, yaw, CLOSED, tolerance=0.015)
+        yield from arm0.hold(place, yaw, OPEN, 6)
+        yield from arm0.move(place + [0, 0, 0.2], yaw, OPEN, tolerance=0.03)
+        axis = handle_axis()
+        yaw = arm0.closing_yaw(np.cross([0.0, 0.0, 1.0], axis))
+        grasp = on_handle(grasp0)
+        yield from arm0.move(lambda: grasp() * [1, 1, 0] + [0, 0, lift], yaw, OPEN, tolerance=0.02)  # over the bin wall
+        yield from arm0.move(lambda: grasp() + [0, 0, 0.1], yaw, OPEN, tolerance=0.01)
+        yield from arm0.move(lambda: grasp() + [0, 0, 0.002], yaw, OPEN, tolerance=0.006)
+        yield from arm0.hold(grasp(), yaw, CLOSED, 12)
+        yield from arm0.move(lambda: arm0.pose()[0] * [1, 1, 0] + [0, 0, lift], yaw, CLOSED, tolerance=0.02)
+        yield from arm0.move(handover + [0, 0, lift - handover[2]], 0.0, CLOSED, tolerance=0.02)
+        yield from arm0.move(handover, 0.0, CLOSED, tolerance=0.008)
+        flags["holding"] = True
+        while not flags["grasped"]:
+            yield arm0.action(handover, 0.0, CLOSED)
+        yield from arm0.hold(handover, 0.0, OPEN, 15)  # fingers wide open before leaving the handle
+        yield from arm0.move(handover + [0, 0, 0.08], 0.0, OPEN, tolerance=0.02)
+        flags["released"] = True
+        yield from arm0.move(handover + [0, -0.15, 0.1], 0.0, OPEN, tolerance=0.03)
+
+    def robot1():
+        trash = transport.trash_pos.copy()
+        yaw = arm1.closing_yaw(Rotation.from_quat(transport.trash_quat).as_matrix()[:, 0])
+        yield from arm1.move(trash + [0, 0, 0.1], yaw, OPEN)
+        yield from arm1.move(trash + [0, 0, 0.0], yaw, OPEN, tolerance=0.006)
+        yield from arm1.hold(trash, yaw, CLOSED, 10)
+        yield from arm1.move(trash + [0, 0, lift - trash[2]], yaw, CLOSED, tolerance=0.02)
+        over = transport.trash_bin_pos + [0, 0, lift - transport.trash_bin_pos[2]]
+        yield from arm1.move(over, yaw, CLOSED, tolerance=0.02)
+        yield from arm1.hold(over, yaw, OPEN, 8)
+        wait = handover + [0, 0.25, 0.15]  # clear of the hammer that robot0 brings
+        yield from arm1.move(wait, 0.0, OPEN, tolerance=0.02)
+        while not flags["holding"]:
+            yield arm1.action(wait, 0.0, OPEN)
+        grasp = on_handle(grasp1)
+        yield from arm1.move(lambda: grasp() + [0, 0, 0.05], 0.0, OPEN, tolerance=0.01)
+        yield from arm1.move(lambda: grasp() + [0, 0, 0.002], 0.0, OPEN, tolerance=0.006)
+        yield from arm1.hold(grasp, 0.0, CLOSED, 12)
+        flags["grasped"] = True
+        while not flags["released"]:
+            yield arm1.action(grasp(), 0.0, CLOSED)
+        bin_top = transport.target_bin_pos + [0, 0, lift - transport.target_bin_pos[2]]
+        yield from arm1.move([0.0, 0.3, handover[2] + 0.03], 0.0, CLOSED, tolerance=0.03)  # back towards its base first
+        yield from arm1.move(bin_top, 0.0, CLOSED, tolerance=0.02)
+        yield from arm1.move(bin_top - [0, 0, 0.12], 0.0, CLOSED, tolerance=0.02)
+        yield from arm1.hold(bin_top - [0, 0, 0.12], 0.0, OPEN, 10)
+        yield from arm1.move(bin_top, 0.0, OPEN, tolerance=0.03)
+
+    return [arm0, arm1], [robot0(), robot1()]
+
+
+def toolhang_script(env, rng):
+    """Not written: Tool Hang needs the frame turned upright from where it lies and its 7.5 mm tip put into the
+    stand's 12 mm mount, then the wrench turned on edge so that its 21 mm ring slides onto the 7.5 mm hook, two
+    6-DoF insertions that top-down waypoints cannot do (see the README). Train on robomimic's tool_hang files."""
+    raise NotImplementedError("there is no scripted Tool Hang expert yet; pass --robomimic-data with robomimic's "
+                              "tool_hang hdf5 (e.g. ph/low_dim_v15.hdf5)")
+
+
+SCRIPTS = {"transport": transport_script, "toolhang": toolhang_script}
+
+
+def expert_episode(task, seed, cameras=False, max_steps=HORIZON, env=None):
+    """One expert episode from RobomimicEnv.reset(seed): a dict in the layout write_hdf5 takes, and whether
+    it succeeded."""
+    env = env or RobomimicEnv(task, cameras=cameras)
+    obs = env.reset(seed=seed)
+    arms, scripts = SCRIPTS[task](env, np.random.default_rng(seed))
+    keys = state_keys(task) + (camera_keys(task) if cameras else [])
+    record = {"obs": [], "next_obs": [], "actions": [], "rewards": [], "dones": [], "states": []}
+    first_success = None
+    for step in range(max_steps):
+        action = []
+        for arm, script in zip(arms, scripts):
+            try:
+                action.append(next(script))
+            except StopIteration:
+                action.append(arm.stay())
+        state = env.sim_state()
+        action = np.clip(np.concatenate(action), -1, 1)
+        next_obs, reward, success, _ = env.step(action)
+        for name, value in (("obs", obs), ("next_obs", next_obs)):
+            record[name].append({k: value[k] for k in keys})
+        record["actions"].append(action), record["rewards"].append(reward)
+        record["dones"].append(int(success)), record["states"].append(state)
+        obs = next_obs
+        if success and first_success is None:
+            first_success = step
+        if first_success is not None and step >= first_success + 10:
+            break
+    demo = {name: {k: np.stack([o[k] for o in record[name]]) for k in keys} for name in ("obs", "next_obs")}
+    demo.update({k: np.array(record[k]) for k in ("actions", "rewards", "dones", "states")})
+    demo["attrs"] = {"seed": seed, "success": int(first_success is not None)}
+    return demo, first_success is not None
+
+
+def generate(task, path, episodes=20, seed=0, cameras=False, keep_failures=False, progress=True):
+    """Run the expert on episodes seed .. seed + episodes - 1, write the successful ones (all with keep_failures)
+    atomically to path in robomimic's layout; returns the success of each episode."""
+    from tqdm import tqdm
+
+    env = RobomimicEnv(task, cameras=cameras)
+    demos, successes = [], []
+    for e in tqdm(range(episodes), desc=f"{task} expert -> {path}", unit="episode", disable=not progress):
+        demo, success = expert_episode(task, seed + e, cameras, env=env)
+        successes.append(success)
+        if success or keep_failures:
+            demos.append(demo)
+    if not demos:
+        raise RuntimeError(f"the {task} expert succeeded in none of {episodes} episodes; nothing written to {path}")
+    write_hdf5(path, demos, env_args(task, cameras), {"expert_episodes": episodes, "expert_successes": int(sum(successes)),
+                                                     "expert_seed": seed})
+    return np.array(successes)
+
+
+@dataclasses.dataclass
+class Args:
+    task: str = "transport"
+    """transport or toolhang"""
+    episodes: int = 20
+    """episodes to run"""
+    seed: int = 0
+    """seed of the first episode (episode e starts from RobomimicEnv.reset(seed + e))"""
+    out: str = ""
+    """dataset file; default data/<task>_expert.hdf5"""
+    cameras: bool = False
+    """record robomimic's camera images too (offscreen rendering)"""
+    keep_failures: bool = False
+    """write the failed episodes too"""
+
+
+def main(argv=None):
+    import cli
+    from envs.robomimic import default_data
+
+    args = cli.parse(Args, argv, description=__doc__)
+    if args.task not in TASKS:
+        raise SystemExit(f"--task must be one of {', '.join(TASKS)}, got {args.task!r}")
+    out = args.out or default_data(args.task)
+    start = time.time()
+    success = generate(args.task, out, args.episodes, args.seed, args.cameras, args.keep_failures)
+    print(f"{args.task}: {len(success)} episodes in {time.time() - start:.0f} s, expert success {100 * success.mean():.1f}% "
+          f"({int(success.sum())}/{len(success)}); written {out}")
+
+
+if __name__ == "__main__":
+    main()

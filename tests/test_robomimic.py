@@ -1,0 +1,283 @@
+"""envs/robomimic.py and envs/robomimic_expert.py: the Euclidean reductions of RFMP, RMFP and DP on the tasks' action
+manifolds, the hdf5 loader on robomimic's layout, the robosuite wrapper, the Transport expert, training and rollouts."""
+import json
+import pathlib
+import subprocess
+import sys
+import types
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from test_rdp import textbook_ddim
+
+import envs
+import rdp
+import rfmp
+import rmfp
+from envs import robomimic
+from manifolds import Power
+from nets import ConditionalUnet1D
+
+ROOT = pathlib.Path(__file__).parent.parent
+F64 = torch.float64
+TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1"]
+OBJECT_DIM = {"toolhang": 44, "transport": 41}
+
+
+def chunk_manifold(task):
+    return Power(envs.load(task).ACTION_MANIFOLD, robomimic.Tp)
+
+
+def unet(n_times, dim):
+    torch.manual_seed(0)
+    return ConditionalUnet1D(dim, 0, n_times, down_dims=(8, 16), time_embed_dim=8, n_groups=4).double()
+
+
+def test_action_manifolds_are_euclidean_so_exp_and_log_are_plus_and_minus():
+    assert envs.load("toolhang").ACTION_MANIFOLD.dim == 7 and envs.load("transport").ACTION_MANIFOLD.dim == 14
+    M = chunk_manifold("transport")
+    gen = torch.Generator().manual_seed(0)
+    a, b, v = (torch.randn(5, 16, 14, dtype=F64, generator=gen) for _ in range(3))
+    torch.testing.assert_close(M.exp(a, v), a + v)
+    torch.testing.assert_close(M.log(a, b), b - a)
+    s = torch.rand(5, 1, 1, dtype=F64, generator=gen)
+    point, speed = M.geodesic(a, b, s)
+    torch.testing.assert_close(point, (1 - s) * a + s * b)
+    torch.testing.assert_close(speed, b - a)
+    torch.testing.assert_close(M.proj(v), v)
+    torch.testing.assert_close(M.proj_tangent(a, v), v)
+
+
+def test_rfmp_is_euclidean_flow_matching_on_transport():
+    """RFMP's regression target is a1 - a0 at a_s = (1 - s) a0 + s a1, and its sampler is Euler's a += v / K."""
+    M, net = chunk_manifold("transport"), unet(1, 14)
+    gen = torch.Generator().manual_seed(1)
+    a0, a1 = torch.randn(4, 16, 14, dtype=F64, generator=gen), torch.randn(4, 16, 14, dtype=F64, generator=gen)
+    s = torch.rand(4, dtype=F64, generator=gen)
+    a_s = (1 - s[:, None, None]) * a0 + s[:, None, None] * a1
+    by_hand = ((net(a_s, (s,), None) - (a1 - a0)) ** 2).sum((1, 2)).mean()
+    torch.testing.assert_close(rfmp.rcfm_loss(net, M, a0, a1, None, s), by_hand)
+    for nfe in (1, 2, 5, 10):
+        a = a0.clone()
+        for k in range(nfe):
+            a = a + net(a, (torch.full((4,), k / nfe, dtype=F64),), None) / nfe
+        torch.testing.assert_close(rfmp.RFMP(M).sample(net, a0, None, nfe), a, rtol=1e-10, atol=1e-10)
+
+
+def test_rmfp_is_euclidean_meanflow_on_transport():
+    """The x1 head's flow map is the straight line from a towards h, the bootstrap target is the mean velocity of
+    the two legs, and K-jump sampling is a_{k+1} = a_k + (t_{k+1} - t_k) u(a_k, t_k, t_{k+1})."""
+    M, net = chunk_manifold("transport"), unet(2, 14)
+    gen = torch.Generator().manual_seed(2)
+    a = torch.randn(4, 16, 14, dtype=F64, generator=gen)
+    s, r, t = torch.rand(3, 4, dtype=F64, generator=gen).sort(0).values
+    col = lambda x: x[:, None, None]  # noqa: E731
+    h = net(a, (s, t), None)
+    u = rmfp.u_theta(net, M, "x1", a, s, t, None)
+    torch.testing.assert_close(u, (h - a) / col(1 - s))
+    torch.testing.assert_close(rmfp.flow_map(M, a, u, s, t), a + col((t - s) / (1 - s)) * (h - a))
+    v = rmfp.u_theta(net, M, "v", a, s, t, None)
+    torch.testing.assert_close(v, h)  # the velocity head is the network's output itself
+    for head in ("v", "x1"):
+        u_sr = rmfp.u_theta(net, M, head, a, s, r, None)
+        a_r = a + col(r - s) * u_sr
+        a_t = a_r + col(t - r) * rmfp.u_theta(net, M, head, a_r, r, t, None)
+        torch.testing.assert_close(rmfp.bootstrap_target(net, M, head, a, s, r, t, None), (a_t - a) / col(t - s))
+        for nfe in (1, 2, 5, 10):
+            x = a.clone()
+            for k in range(nfe):
+                t0, t1 = torch.full((4,), k / nfe, dtype=F64), torch.full((4,), (k + 1) / nfe, dtype=F64)
+                x = x + col(t1 - t0) * rmfp.u_theta(net, M, head, x, t0, t1, None)
+            torch.testing.assert_close(rmfp.RMFP(M, head).sample(net, a, None, nfe), x, rtol=1e-9, atol=1e-9)
+
+
+def test_dp_is_textbook_ddim_on_tool_hang():
+    M, net = chunk_manifold("toolhang"), unet(1, 7)
+    a0 = torch.randn(3, 16, 7, dtype=F64, generator=torch.Generator().manual_seed(3))
+    dp = rdp.DP(M)
+    for nfe in (1, 2, 5, 10):
+        reference = textbook_ddim(net, a0, rdp.sampling_levels(nfe), dp.abar)
+        torch.testing.assert_close(dp.sample(net, a0, None, nfe), reference, rtol=1e-9, atol=1e-9)
+
+
+def synthetic_demos(task, lengths, seed=0, image=None):
+    """Demonstrations of random numbers in the layout write_hdf5 takes; obs at step k of demo e hold 1000 e + k."""
+    rng = np.random.default_rng(seed)
+    dims = {"eef_pos": 3, "eef_quat": 4, "gripper_qpos": 2}
+    demos = []
+    for e, n in enumerate(lengths):
+        obs = {k: rng.normal(size=(n, dims.get(k.partition("_")[2], OBJECT_DIM[task]))) for k in robomimic.state_keys(task)}
+        obs["object"][:, 0] = 1000 * e + np.arange(n)
+        if image:
+            obs[image] = rng.integers(0, 256, (n, 8, 8, 3), dtype=np.uint8)
+        demos.append({"obs": obs, "next_obs": {k: np.roll(v, -1, 0) for k, v in obs.items()},
+                      "actions": rng.uniform(-1, 1, (n, 7 * robomimic.TASKS[task]["arms"])),
+                      "rewards": np.zeros(n), "dones": np.eye(n)[-1], "states": rng.normal(size=(n, 5))})
+    return demos
+
+
+def test_hdf5_round_trip_and_atomic_write(tmp_path, monkeypatch):
+    path = tmp_path / "demos.hdf5"
+    demos = synthetic_demos("transport", [5, 7], image="agentview_image")
+    arguments = {"env_name": "TwoArmTransport", "type": 1, "env_kwargs": {"control_freq": 20}}
+    robomimic.write_hdf5(path, demos, arguments, {"expert_episodes": 3})
+    assert [p.name for p in tmp_path.iterdir()] == ["demos.hdf5"]
+    keys = robomimic.state_keys("transport") + ["agentview_image"]
+    loaded_args, episodes = robomimic.load_hdf5(path, keys)
+    assert loaded_args == arguments and len(episodes) == 2
+    for demo, episode in zip(demos, episodes):
+        np.testing.assert_array_equal(episode["actions"], demo["actions"])
+        np.testing.assert_array_equal(episode["dones"], demo["dones"])
+        for k in keys:
+            np.testing.assert_array_equal(episode["obs"][k], demo["obs"][k])
+    assert episodes[0]["obs"]["agentview_image"].dtype == np.uint8
+    with h5py.File(path) as h5:
+        assert h5["data"].attrs["total"] == 12 and h5["data/demo_1"].attrs["num_samples"] == 7
+        assert h5["data"].attrs["expert_episodes"] == 3 and "next_obs/object" in h5["data/demo_0"]
+    # a crash while writing leaves the old file whole and no temporary file behind
+    monkeypatch.setattr(h5py, "File", lambda *a, **k: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        robomimic.write_hdf5(path, demos[:1], arguments)
+    monkeypatch.undo()
+    assert [p.name for p in tmp_path.iterdir()] == ["demos.hdf5"] and len(robomimic.load_hdf5(path, keys)[1]) == 2
+
+
+def test_loader_reads_robomimics_own_layout_and_names_what_is_wrong(tmp_path):
+    path = tmp_path / "robomimic.hdf5"
+    with h5py.File(path, "w") as h5:  # as robomimic writes it: demo_10 after demo_2, a mask of byte strings
+        data = h5.create_group("data")
+        data.attrs["env_args"] = json.dumps({"env_name": "ToolHang", "type": 1, "env_kwargs": {}})
+        for i, n in ((2, 3), (10, 4)):
+            g = data.create_group(f"demo_{i}")
+            g.attrs["num_samples"] = n
+            g.create_dataset("obs/robot0_eef_pos", data=np.full((n, 3), i, np.float32))
+            g.create_dataset("actions", data=np.full((n, 7), i / 10))
+            g.create_dataset("dones", data=np.zeros(n))
+        h5.create_dataset("mask/valid", data=np.array([b"demo_10"]))
+    arguments, episodes = robomimic.load_hdf5(path, ["robot0_eef_pos"])
+    assert arguments["env_name"] == "ToolHang" and [len(e["actions"]) for e in episodes] == [3, 4]
+    assert episodes[1]["obs"]["robot0_eef_pos"][0, 0] == 10
+    assert [len(e["actions"]) for e in robomimic.load_hdf5(path, ["robot0_eef_pos"], "valid")[1]] == [4]
+    with pytest.raises(ValueError, match=r"data/demo_2/obs has no object \(it has robot0_eef_pos\)"):
+        robomimic.load_hdf5(path, ["robot0_eef_pos", "object"])
+    with pytest.raises(ValueError, match="has no mask/train"):
+        robomimic.load_hdf5(path, ["robot0_eef_pos"], "train")
+    with h5py.File(tmp_path / "empty.hdf5", "w") as h5:
+        h5.create_group("other")
+    with pytest.raises(ValueError, match="empty.hdf5 has no 'data' group"):
+        robomimic.load_hdf5(tmp_path / "empty.hdf5", [])
+    with pytest.raises(FileNotFoundError, match="python envs/robomimic_expert.py"):
+        robomimic.load_hdf5(tmp_path / "missing.hdf5", [])
+
+
+def test_training_data_windows_stay_inside_each_demo(tmp_path):
+    path = tmp_path / "demos.hdf5"
+    demos = synthetic_demos("transport", [3, 4])
+    robomimic.write_hdf5(path, demos, {})
+    obs, chunks = robomimic.training_data(types.SimpleNamespace(task="transport", robomimic_data=str(path)))
+    d = 2 * 9 + OBJECT_DIM["transport"]
+    assert obs.shape == (7, 2, d) and chunks.shape == (7, 16, 14)
+    first_object = 2 * 9  # the object keys follow the two arms' 9 numbers each
+    np.testing.assert_array_equal(obs[:, :, first_object], [[0, 0], [0, 1], [1, 2], [1000, 1000], [1000, 1001],
+                                                            [1001, 1002], [1002, 1003]])
+    np.testing.assert_array_equal(chunks[3, :4], demos[1]["actions"])  # a new demo starts a new chunk
+    np.testing.assert_array_equal(chunks[3, 4:], np.repeat(demos[1]["actions"][-1:], 12, 0))  # then holds its last
+    np.testing.assert_array_equal(obs[4, 1, :3], demos[1]["obs"]["robot0_eef_pos"][1])
+    with pytest.raises(ValueError, match="actions have 14 dimensions, toolhang has 7"):
+        robomimic.training_data(types.SimpleNamespace(task="toolhang", robomimic_data=str(path)))
+    with pytest.raises(ValueError, match="robomimic_obs must be state or image"):
+        robomimic.training_data(types.SimpleNamespace(task="transport", robomimic_data=str(path), robomimic_obs="rgb"))
+
+
+@pytest.fixture(scope="module")
+def transport_env():
+    return robomimic.RobomimicEnv("transport")
+
+
+def test_env_reset_is_seeded_and_actions_are_world_frame_deltas(transport_env):
+    env = transport_env
+    first, again, other = (env.state_vector(env.reset(seed=s)) for s in (3, 3, 4))
+    np.testing.assert_array_equal(first, again)
+    assert not np.allclose(first, other) and first.shape == (2 * 9 + OBJECT_DIM["transport"],)
+    start = env.reset(seed=3)
+    push = np.zeros(14)
+    push[7] = 0.5  # robot1 (its base turned by -90 degrees about z) asked for +x in the world, 2.5 cm a step
+    for _ in range(10):
+        obs, reward, success, info = env.step(push)
+    moved0 = obs["robot0_eef_pos"] - start["robot0_eef_pos"]
+    moved1 = obs["robot1_eef_pos"] - start["robot1_eef_pos"]
+    assert moved1[0] > 0.1 and abs(moved1[1]) < 0.02 and np.abs(moved0).max() < 0.01
+    assert reward == 0.0 and not success and info["state"].ndim == 1
+    with pytest.raises(ValueError, match=r"transport takes actions of shape \(14,\)"):
+        env.step(np.zeros(7))
+
+
+def test_tool_hang_resets_and_steps():
+    env = robomimic.RobomimicEnv("toolhang")
+    obs = env.reset(seed=0)
+    assert env.state_vector(obs).shape == (9 + OBJECT_DIM["toolhang"],)
+    obs, _, success, _ = env.step(np.r_[np.zeros(6), 1.0])
+    assert not success and env.steps == 1
+    with pytest.raises(ValueError, match="unknown robomimic task 'lift'"):
+        robomimic.make_env("lift")
+
+
+def test_transport_expert_succeeds_on_seed_0_and_its_states_restore_the_scene(transport_env, tmp_path):
+    from envs.robomimic_expert import expert_episode
+
+    demo, success = expert_episode("transport", 0, env=transport_env)
+    n = len(demo["actions"])
+    assert success and n < robomimic.HORIZON and demo["dones"][-1] == 1 and demo["dones"][:-11].sum() == 0
+    assert np.abs(demo["actions"]).max() <= 1 and demo["actions"].shape == (n, 14)
+    robomimic.write_hdf5(tmp_path / "expert.hdf5", [demo], robomimic.env_args("transport"))
+    arguments, (episode,) = robomimic.load_hdf5(tmp_path / "expert.hdf5", robomimic.state_keys("transport"))
+    assert arguments["env_name"] == "TwoArmTransport"
+    assert arguments["env_kwargs"]["controller_configs"]["body_parts"]["right"]["input_ref_frame"] == "world"
+    # the recorded MuJoCo state of step k puts the payload where the observation of step k saw it
+    sim = transport_env.env.sim
+    for k in (0, n // 2, n - 1):
+        sim.set_state_from_flattened(demo["states"][k])
+        sim.forward()
+        np.testing.assert_allclose(transport_env.env.transport.payload_pos, episode["obs"]["object"][k, :3], atol=1e-9)
+
+
+def test_evaluate_runs_the_episodes_in_lock_step():
+    shapes = []
+
+    def still(obs):  # hold every arm where it is, gripper open
+        shapes.append(obs.shape)
+        chunk = np.zeros((len(obs), robomimic.Tp, 7))
+        chunk[..., 6] = -1
+        return chunk
+
+    scores = robomimic.evaluate(still, types.SimpleNamespace(task="toolhang", episodes=3, batch=2, horizon=20))
+    assert scores == {"success": 0.0, "per_episode": [0, 0, 0], "steps": [20, 20, 20]}
+    assert shapes == [(2, 2, 53)] * 3 + [(1, 2, 53)] * 3  # ceil(20 / Ta) chunks per batch of episodes
+
+
+def run(script, *args):
+    result = subprocess.run([sys.executable, script, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    if result.returncode:
+        raise AssertionError(f"{script} {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
+    return result.stdout
+
+
+def test_train_then_eval_and_the_table_script_on_transport(tmp_path):
+    data = tmp_path / "demos.hdf5"
+    robomimic.write_hdf5(data, synthetic_demos("transport", [20, 20]), robomimic.env_args("transport"),
+                         {"expert_episodes": 2, "expert_successes": 2})
+    run("train.py", "--task", "transport", "--method", "dp", "--robomimic-data", str(data), "--max-steps", "2",
+        *TINY, "--out", str(tmp_path / "run"))
+    out = run("eval.py", "--ckpt", str(tmp_path / "run" / "ckpt.pt"), "--nfe", "1", "2", "--episodes", "1",
+              "--horizon", "8", "--threads", "1")
+    assert "(transport, step 2)" in out and "DP " in out and "NFE 2" in out
+    results = json.loads((tmp_path / "run" / "eval.json").read_text())["results"]
+    assert [r["nfe"] for r in results] == [1, 2] and all(r["steps"] == [8] for r in results)
+    out = run("benchmarks/robomimic_table.py", "--task", "transport", "--out", str(tmp_path / "table"), "--methods",
+              "rfmp", "--data", str(data), "--epochs", "1", "--episodes", "1", "--horizon", "8", "--", *TINY,
+              "--max-steps", "2")
+    assert "Table V" in out and "RFM " in out and "(94.0)" in out and "(86.0)" in out and "Expert" in out
+    table = json.loads((tmp_path / "table" / "table.json").read_text())
+    assert set(table["table"]) == {"rfmp"} and len(table["table"]["rfmp"]) == 4 and table["expert"] == 100.0
