@@ -13,13 +13,14 @@ has ended holds its pose. The arms meet through flags (the handover).
 Transport (both arms, 14-D): robot1 (the far table) picks the trash cube out of the target bin and drops it in the
 trash bin, then waits at the handover point; meanwhile robot0 lifts the lid off the start bin and sets it down on
 its table, grasps the hammer's handle a little off its centre, lifts it, turns it so the handle points along +y,
-and holds it over the gap between the tables; robot1 grasps the other end of the handle, robot0 lets go, and robot1
-carries the hammer over the target bin and drops it. Tool Hang: no expert yet (see `toolhang_script`).
+and holds it over the gap between the tables; robot1 grasps the other end of the handle (nearer the middle when the
+heavy head is on robot0's side, so that it does not carry the hammer by a long lever), robot0 lets go and backs
+off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it. Tool Hang: no expert yet (see `toolhang_script`).
 
 Demonstrations follow robomimic: at each step the observation before the step, the action, reward, done (1 at
 success) and the flattened MuJoCo state; an episode ends 10 steps after the task first succeeds, or at 700
-steps. Episode e starts from RobomimicEnv.reset(seed + e); each draws a small style (waypoint heights and grasp
-offsets) from its seed, so demonstrations of one scene differ. Written atomically in robomimic's hdf5 layout,
+steps. Episode e starts from RobomimicEnv.reset(seed + e); each draws a small style from its seed (the lift
+height, where the lid goes down, the handover height), so demonstrations of one scene differ. Written atomically in robomimic's hdf5 layout,
 with only the successful episodes unless --keep-failures.
 
 Exports: Arm, transport_script, toolhang_script, expert_episode, generate, Args, main.
