@@ -9,8 +9,14 @@ encoded observation into one conditioning vector that modulates every residual b
 rest of the network is identical. The methods read h through a head (rfmp.py, rmfp.py) that maps it
 onto the tangent space or the manifold.
 
+Observations are a state stack (StateEncoder) or, in the vision settings, a dict of a state stack and
+camera frame stacks: each camera has its own ResNet-18 (GroupNorm in place of BatchNorm, as Diffusion
+Policy does for policies) to a 512-dimensional feature per frame, concatenated with the state
+(VisionEncoder, Sec. III-C).
+
 Symbols: Tp prediction horizon, To observation horizon, D ambient size of one action.
-Exports: SinusoidalTimeEmbedding, ConditionalResidualBlock1D, ConditionalUnet1D, StateEncoder, PolicyNet.
+Exports: SinusoidalTimeEmbedding, ConditionalResidualBlock1D, ConditionalUnet1D, StateEncoder, ResNet18,
+VisionEncoder, PolicyNet.
 """
 import math
 
@@ -127,6 +133,89 @@ class StateEncoder(nn.Module):
         if obs.shape[1:] != (self.obs_horizon, self.obs_dim):
             raise ValueError(f"observation stack must be (B, {self.obs_horizon}, {self.obs_dim}), got {tuple(obs.shape)}")
         return obs.flatten(1)
+
+
+def group_norm(channels):
+    """Diffusion Policy's replacement of BatchNorm in its ResNets: GroupNorm with 16 channels per group."""
+    return nn.GroupNorm(channels // 16, channels)
+
+
+class BasicBlock(nn.Module):
+    """ResNet's basic block: two 3 x 3 convolutions and a shortcut (1 x 1 and strided where the shape changes)."""
+
+    def __init__(self, in_channels, out_channels, stride):
+        super().__init__()
+        self.conv1 = nn.Conv2d(in_channels, out_channels, 3, stride, 1, bias=False)
+        self.norm1 = group_norm(out_channels)
+        self.conv2 = nn.Conv2d(out_channels, out_channels, 3, 1, 1, bias=False)
+        self.norm2 = group_norm(out_channels)
+        self.shortcut = nn.Identity() if stride == 1 and in_channels == out_channels else nn.Sequential(
+            nn.Conv2d(in_channels, out_channels, 1, stride, bias=False), group_norm(out_channels))
+
+    def forward(self, x):
+        h = torch.relu(self.norm1(self.conv1(x)))
+        return torch.relu(self.norm2(self.conv2(h)) + self.shortcut(x))
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 (He et al. 2016) up to its global average pool: (B, 3, H, W) in [0, 1] -> (B, 512).
+
+    The torchvision architecture (7 x 7 stem, max pool, four stages of two basic blocks at 64, 128, 256,
+    512 channels) written out here, with GroupNorm for BatchNorm and random initialisation."""
+
+    out_dim = 512
+
+    def __init__(self):
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, 2, 3, bias=False), group_norm(64), nn.ReLU(),
+                                  nn.MaxPool2d(3, 2, 1))
+        stages, width = [], 64
+        for out, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
+            stages += [BasicBlock(width, out, stride), BasicBlock(out, out, 1)]
+            width = out
+        self.stages = nn.Sequential(*stages)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def forward(self, x):
+        return self.stages(self.stem(x)).mean((2, 3))
+
+
+class VisionEncoder(nn.Module):
+    """A state stack and camera frame stacks -> one conditioning vector.
+
+    obs = {"state": (B, To, state_dim), camera: (B, To, H, W, 3) uint8 (or floats in [0, 255]), ...}
+    -> (B, To * (state_dim + 512 * n_cameras)): every frame of every camera through that camera's ResNet-18,
+    then per frame the state and the features side by side, flattened over the stack."""
+
+    def __init__(self, state_dim, obs_horizon, cameras):
+        super().__init__()
+        self.state_dim, self.obs_horizon = state_dim, obs_horizon
+        self.cameras = {name: tuple(shape) for name, shape in cameras.items()}  # name -> (H, W)
+        if not self.cameras:
+            raise ValueError("VisionEncoder needs at least one camera; use StateEncoder for state observations")
+        self.nets = nn.ModuleDict({name: ResNet18() for name in self.cameras})
+        self.out_dim = obs_horizon * (state_dim + ResNet18.out_dim * len(self.cameras))
+
+    def forward(self, obs):
+        missing = {"state", *self.cameras} - set(obs)
+        if missing:
+            raise ValueError(f"observation has no {', '.join(sorted(missing))} (expected state and cameras "
+                             f"{', '.join(self.cameras)})")
+        state = obs["state"]
+        batch = state.shape[0]
+        if state.shape[1:] != (self.obs_horizon, self.state_dim):
+            raise ValueError(f"obs['state'] must be (B, {self.obs_horizon}, {self.state_dim}), got {tuple(state.shape)}")
+        parts = [state]
+        for name, net in self.nets.items():
+            frames = obs[name]
+            if frames.shape != (batch, self.obs_horizon, *self.cameras[name], 3):
+                raise ValueError(f"obs[{name!r}] must be (B, {self.obs_horizon}, {', '.join(map(str, self.cameras[name]))}, 3) "
+                                 f"frames, got {tuple(frames.shape)}")
+            x = frames.flatten(0, 1).permute(0, 3, 1, 2).to(state.dtype) / 255  # (B * To, 3, H, W)
+            parts.append(net(x).unflatten(0, (batch, self.obs_horizon)))
+        return torch.cat(parts, -1).flatten(1)
 
 
 class PolicyNet(nn.Module):

@@ -4,6 +4,8 @@
     normalise o with the training statistics, encode it once, draw the sampler's start (a_0 ~ rho_0 on
     A^Tp for the flows, the forward process's terminal law for the diffusion methods) and run the
     method's sampler with `nfe` network evaluations.
+    With cameras, o is a dict: {"state": (B, To, obs_dim), camera: (B, To, H, W, 3) uint8 frames, ...};
+    only the state is normalised, the encoder (nets.VisionEncoder) scales the frames.
 
 A checkpoint is one torch file of plain tensors, numbers and strings (loadable with weights_only=True):
 the whole training config, model and EMA weights, optimizer and schedule state, step, RNG state, the
@@ -11,7 +13,8 @@ normaliser statistics, the action manifold (as its repr), the prior (kind, scale
 the network's constructor arguments; `policy_from_checkpoint` rebuilds the policy from it alone.
 It is written atomically: to a temporary file in the same folder, then renamed over the old one.
 
-Exports: METHODS, PAPER_NAMES, make_method, Normalizer, Policy, save_checkpoint, load_checkpoint, policy_from_checkpoint.
+Exports: METHODS, PAPER_NAMES, make_method, as_observation, select, Normalizer, Policy, save_checkpoint,
+load_checkpoint, policy_from_checkpoint.
 """
 import pathlib
 
@@ -23,7 +26,7 @@ import rfmp
 import rmfp
 from atomic import write_atomically
 from manifolds import Power, make_prior, manifold_from_repr
-from nets import PolicyNet, StateEncoder
+from nets import PolicyNet, StateEncoder, VisionEncoder
 
 FORMAT = "rmfp-checkpoint-v1"
 
@@ -47,18 +50,38 @@ def make_method(name, chunk_manifold, lambda_anchor=1.0, lambda_semi=1.0, center
     return METHODS[name](chunk_manifold, lambda_anchor, lambda_semi, centers)
 
 
+def as_observation(obs, dtype=torch.float32):
+    """An observation stack as torch: an array becomes a `dtype` tensor; a dict keeps its camera frames'
+    dtype (uint8) and makes its "state" a `dtype` tensor."""
+    if not isinstance(obs, dict):
+        return torch.as_tensor(obs, dtype=dtype)
+    if "state" not in obs:
+        raise ValueError(f"a camera observation needs a 'state' entry (proprioception), got keys {sorted(obs)}")
+    return {k: torch.as_tensor(v, dtype=dtype) if k == "state" else torch.as_tensor(v) for k, v in obs.items()}
+
+
+def select(obs, index=slice(None), device=None):
+    """obs[index] (on `device`), for a tensor or a dict of tensors."""
+    if isinstance(obs, dict):
+        return {k: v[index].to(device) for k, v in obs.items()}
+    return obs[index].to(device)
+
+
 class Normalizer:
-    """z-scores per observation coordinate, with the statistics of the training observations."""
+    """z-scores per state coordinate, with the statistics of the training observations; camera frames pass."""
 
     def __init__(self, mean, std):
         self.mean, self.std = mean, std
 
     @classmethod
     def fit(cls, obs):
-        flat = obs.reshape(-1, obs.shape[-1])
+        state = obs["state"] if isinstance(obs, dict) else obs
+        flat = state.reshape(-1, state.shape[-1])
         return cls(flat.mean(0), flat.std(0).clamp_min(1e-6))
 
     def __call__(self, obs):
+        if isinstance(obs, dict):
+            return {**obs, "state": (obs["state"] - self.mean) / self.std}
         return (obs - self.mean) / self.std
 
     def state_dict(self):
@@ -73,11 +96,11 @@ class Policy:
 
     @torch.inference_mode()
     def __call__(self, obs, nfe=1, generator=None):
-        """obs (B, To, obs_dim), numpy or torch -> chunk (B, Tp, D) of the same kind."""
-        as_numpy = isinstance(obs, np.ndarray)
-        o = torch.as_tensor(obs, dtype=self.normalizer.mean.dtype)
+        """obs (B, To, obs_dim) or a dict with cameras, numpy or torch -> chunk (B, Tp, D) of the same kind."""
+        as_numpy = isinstance(obs["state"] if isinstance(obs, dict) else obs, np.ndarray)
+        o = as_observation(obs, self.normalizer.mean.dtype)
         cond = self.net.encode(self.normalizer(o))
-        a0 = self.method.initial_point(self.prior, (o.shape[0], self.horizon), generator)
+        a0 = self.method.initial_point(self.prior, (cond.shape[0], self.horizon), generator)
         chunk = self.method.sample(self.net, a0, cond, nfe)
         return chunk.double().numpy() if as_numpy else chunk
 
@@ -108,9 +131,11 @@ def load_checkpoint(path):
 
 
 def build_net(spec):
-    """The PolicyNet described by a checkpoint's 'net' entry."""
+    """The PolicyNet described by a checkpoint's 'net' entry (with a "cameras" entry {name: (H, W)} in the
+    vision settings)."""
     spec = dict(spec)
-    encoder = StateEncoder(spec.pop("obs_dim"), spec.pop("obs_horizon"))
+    obs_dim, obs_horizon, cameras = spec.pop("obs_dim"), spec.pop("obs_horizon"), spec.pop("cameras", None)
+    encoder = VisionEncoder(obs_dim, obs_horizon, cameras) if cameras else StateEncoder(obs_dim, obs_horizon)
     return PolicyNet(spec.pop("action_dim"), encoder, spec.pop("n_times"), **spec)
 
 

@@ -25,7 +25,7 @@ from tqdm import tqdm
 import cli
 import envs
 from manifolds import Power, make_prior, sphere_means
-from policy import Normalizer, build_net, load_checkpoint, make_method, save_checkpoint
+from policy import Normalizer, as_observation, build_net, load_checkpoint, make_method, save_checkpoint, select
 
 
 @dataclasses.dataclass
@@ -52,7 +52,8 @@ class Args:
     """Push-T demonstrations: our expert's .npz (generated on first use if it is the default and missing)
     or Diffusion Policy's pusht_cchi_v7_replay.zarr"""
     pusht_obs: str = "state"
-    """Push-T observation: state (9 block keypoints and the agent position); image needs the ResNet-18 encoder"""
+    """Push-T observation: state (9 block keypoints and the agent position) or image (the agent position and a
+    96 x 96 frame, through a ResNet-18)"""
     epochs: int = 0
     """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht)"""
     batch_size: int = 64
@@ -151,17 +152,21 @@ def main(argv=None):
     task = envs.load(args.task)
     if not args.epochs:
         args = dataclasses.replace(args, epochs=task.EPOCHS)
-    obs, chunks = (torch.as_tensor(x, dtype=torch.float32) for x in task.training_data(args))  # (N, To, o), (N, Tp, D)
+    obs, chunks = task.training_data(args)  # (N, To, o) or {"state": (N, To, o), camera: (N, To, H, W, 3)}, (N, Tp, D)
+    obs, chunks = as_observation(obs), torch.as_tensor(chunks, dtype=torch.float32)
+    state_obs = obs["state"] if isinstance(obs, dict) else obs
     n_windows, horizon, action_dim = chunks.shape
     A, M = task.ACTION_MANIFOLD, Power(task.ACTION_MANIFOLD, horizon)
 
     normalizer = Normalizer.fit(obs)
-    obs, chunks = normalizer(obs).to(device), chunks.to(device)
+    obs, chunks = select(normalizer(obs), device=device), chunks.to(device)
     means = sphere_means(A, chunks.cpu())
     prior = make_prior(A, sphere=args.prior, scale=args.prior_scale, means=means)
     method = make_method(args.method, M, args.lambda_anchor, args.lambda_semi, means)
-    net_spec = {"action_dim": action_dim, "obs_dim": obs.shape[-1], "obs_horizon": obs.shape[1],
+    net_spec = {"action_dim": action_dim, "obs_dim": state_obs.shape[-1], "obs_horizon": state_obs.shape[1],
                 "n_times": method.n_times, **dataclasses.asdict(args.net)}
+    if isinstance(obs, dict):  # camera frames (N, To, H, W, 3) -> one ResNet-18 per camera
+        net_spec["cameras"] = {k: list(v.shape[2:4]) for k, v in obs.items() if k != "state"}
     net = build_net(net_spec).to(device)
     ema = copy.deepcopy(net).requires_grad_(False)
     objective = Objective(net, method)
@@ -199,7 +204,7 @@ def main(argv=None):
             "ema": ema.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
             "rng": torch.get_rng_state(), "normalizer": normalizer.state_dict(), "manifold": repr(A), "net": net_spec,
             "prior": {"sphere": args.prior, "scale": args.prior_scale, "means": means},
-            "horizons": {"observation": obs.shape[1], "prediction": horizon, "action": task.Ta}})
+            "horizons": {"observation": state_obs.shape[1], "prediction": horizon, "action": task.Ta}})
 
     last = min(total_steps, args.max_steps or total_steps)
     if world > 1 and rank == 0:
@@ -217,7 +222,7 @@ def main(argv=None):
             a0 = method.initial_point(prior, (global_batch, horizon))[mine].to(device)
             draws = {k: v[mine].to(device) for k, v in method.draw((global_batch, horizon, action_dim)).items()}
             local = index[mine].to(device)
-            loss, parts = objective(obs[local], a0, chunks[local], draws)
+            loss, parts = objective(select(obs, local), a0, chunks[local], draws)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

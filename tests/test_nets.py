@@ -4,7 +4,8 @@ import math
 import pytest
 import torch
 
-from nets import ConditionalResidualBlock1D, ConditionalUnet1D, PolicyNet, SinusoidalTimeEmbedding, StateEncoder
+from nets import (ConditionalResidualBlock1D, ConditionalUnet1D, PolicyNet, ResNet18, SinusoidalTimeEmbedding, StateEncoder,
+                  VisionEncoder)
 
 
 def small_net(n_times=2):
@@ -90,3 +91,54 @@ def test_clear_errors():
     with pytest.raises(ValueError, match="even"):
         SinusoidalTimeEmbedding(7)
     assert math.isfinite(net(a, (s, s), net.encode(obs)).sum().item())
+
+
+def test_resnet18_has_torchvisions_architecture_and_groupnorm():
+    net = ResNet18()
+    # torchvision's resnet18 has 11,689,512 parameters, of which its 1000-way classifier holds 512 * 1000 + 1000;
+    # GroupNorm has the same affine parameters as the BatchNorm it replaces.
+    assert sum(p.numel() for p in net.parameters()) == 11_689_512 - 513_000
+    assert not any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in net.modules())
+    x = torch.rand(2, 3, 96, 96)
+    assert net.stages(net.stem(x)).shape == (2, 512, 3, 3)  # 96 / 32
+    assert net(x).shape == (2, 512)
+
+
+def test_resnet18_images_do_not_interact_within_a_batch_in_training_mode():
+    # the reason for GroupNorm: with BatchNorm an image's feature would depend on the rest of the batch
+    torch.manual_seed(0)
+    net = ResNet18().train()
+    x = torch.rand(3, 3, 64, 64)
+    y = x.clone()
+    y[1:] = torch.rand(2, 3, 64, 64)
+    torch.testing.assert_close(net(y)[0], net(x)[0])
+    assert (net(x)[1] - net(y)[1]).abs().max() > 1e-4
+
+
+def test_vision_encoder_lays_out_state_and_camera_features_per_frame():
+    torch.manual_seed(0)
+    enc = VisionEncoder(state_dim=2, obs_horizon=2, cameras={"front": (32, 32), "wrist": (16, 24)})
+    obs = {"state": torch.randn(3, 2, 2), "front": torch.randint(0, 256, (3, 2, 32, 32, 3), dtype=torch.uint8),
+           "wrist": torch.randint(0, 256, (3, 2, 16, 24, 3), dtype=torch.uint8)}
+    out = enc(obs)
+    assert out.shape == (3, enc.out_dim) and enc.out_dim == 2 * (2 + 512 * 2)
+    for k in range(2):  # frame k: state, front features, wrist features
+        frame = out[:, k * 1026:(k + 1) * 1026]
+        torch.testing.assert_close(frame[:, :2], obs["state"][:, k])
+        for name, part in (("front", frame[:, 2:514]), ("wrist", frame[:, 514:])):
+            image = obs[name][:, k].permute(0, 3, 1, 2).float() / 255
+            torch.testing.assert_close(part, enc.nets[name](image), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="no wrist"):
+        enc({"state": obs["state"], "front": obs["front"]})
+    with pytest.raises(ValueError, match=r"obs\['front'\] must be"):
+        enc({**obs, "front": obs["front"][:, :, :16]})
+
+
+def test_gradients_reach_the_camera_encoder_through_the_policy_net():
+    torch.manual_seed(0)
+    net = PolicyNet(3, VisionEncoder(2, 2, {"cam": (32, 32)}), 2, down_dims=(16, 32), time_embed_dim=16)
+    obs = {"state": torch.randn(4, 2, 2), "cam": torch.randint(0, 256, (4, 2, 32, 32, 3), dtype=torch.uint8)}
+    a, s, t = torch.randn(4, 16, 3), torch.rand(4), torch.rand(4)
+    net(a, (s, t), net.encode(obs)).square().mean().backward()
+    resnet = net.encoder.nets["cam"]
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in resnet.parameters())
