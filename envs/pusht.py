@@ -26,7 +26,9 @@ maps onto a cap around the north pole of polar radius 2 atan(|u|) <= 2 atan(1 / 
 Observations, To = 2 of them stacked: "state" (default), 20 numbers as Diffusion Policy's low-dimensional
 Push-T: 9 block keypoints (the T's 8 corners and its centre of gravity, in pixels; theirs are 9 points
 drawn by farthest-point sampling) then the agent position; "image": {"image": 96 x 96 x 3 uint8 frame,
-"agent_pos": 2}, rendered with Pillow (no display). Chunks: Tp = 16 targets on S^2, the first Ta = 8
+"agent_pos": 2}, rendered with Pillow (no display), which the policy sees as {"state": agent positions,
+"image": frames} through one ResNet-18 (nets.VisionEncoder); training renders the frames of the
+recorded states. Chunks: Tp = 16 targets on S^2, the first Ta = 8
 executed (10 Hz, as recorded). Evaluation: 50 episodes from seeds 100000 + i, at most 300 steps each.
 
 Demonstrations live in one layout, Diffusion Policy's replay buffer: data/state (N, 5) = agent x, y,
@@ -34,7 +36,7 @@ block x, y, angle; data/action (N, 2) the commanded target; data/keypoint (N, 9,
 `load_replay` reads their pusht_cchi_v7_replay.zarr or our generated .npz (pusht_expert.py writes it).
 
 Exports: To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, GOAL_POSE, to_sphere, to_plane, tee_polygon, keypoints, coverage,
-PushTEnv, load_replay, windows, training_data, evaluate, table, render_state, save_figure.
+PushTEnv, load_replay, windows, render_states, training_data, evaluate, table, render_state, save_figure.
 """
 import pathlib
 
@@ -258,18 +260,50 @@ def windows(obs, actions, episode_ends, obs_horizon=To, horizon=Tp):
     return obs[np.concatenate(obs_index)], actions[np.concatenate(act_index)]
 
 
+def render_states(states, size=96):
+    """Frames (N, size, size, 3) uint8 of states (N, 5), with a progress bar (about 1 ms a frame)."""
+    from tqdm import tqdm
+
+    return np.stack([render_state(s, size) for s in tqdm(states, desc="rendering Push-T frames", leave=False)])
+
+
+def observation_kind(args):
+    kind = getattr(args, "pusht_obs", "state")
+    if kind not in ("state", "image"):
+        raise ValueError(f"pusht_obs must be 'state' or 'image', got {kind!r}")
+    return kind
+
+
 def training_data(args):
     """The windows of the demonstrations at args.pusht_data, chunks on S^2; the default file is generated
-    by the expert (pusht_expert.py) on first use."""
-    if getattr(args, "pusht_obs", "state") != "state":
-        raise ValueError("pusht_obs='image' needs the ResNet-18 image encoder, which nets.py does not have yet; "
-                         "train with --pusht-obs state")
+    by the expert (pusht_expert.py) on first use. With args.pusht_obs = "image" the observations are
+    {"state": agent position, "image": the 96 x 96 frame rendered from the recorded state}."""
+    kind = observation_kind(args)
     path = pathlib.Path(getattr(args, "pusht_data", DEFAULT_DATA))
     if not path.exists() and str(path) == DEFAULT_DATA:
         from envs import pusht_expert
         pusht_expert.generate(path)
     data = load_replay(path)
-    return windows(state_observation(data["state"]), to_sphere(data["action"]), data["episode_ends"])
+    states, actions, ends = data["state"], to_sphere(data["action"]), data["episode_ends"]
+    if kind == "state":
+        return windows(state_observation(states), actions, ends)
+    agent, chunks = windows(states[:, :2], actions, ends)
+    frames, _ = windows(render_states(states), actions[:, :0], ends)
+    return {"state": agent, "image": frames}, chunks
+
+
+def stack(history):
+    """The policy's input from per-step observations: (To, 20) states, or the image setting's dict of
+    {"state": (To, 2) agent positions, "image": (To, 96, 96, 3) frames}."""
+    if isinstance(history[0], dict):
+        return {"state": np.stack([h["agent_pos"] for h in history]), "image": np.stack([h["image"] for h in history])}
+    return np.stack(history)
+
+
+def batch(stacks):
+    if isinstance(stacks[0], dict):
+        return {k: np.stack([s[k] for s in stacks]) for k in stacks[0]}
+    return np.stack(stacks)
 
 
 def evaluate(policy, args):
@@ -277,13 +311,13 @@ def evaluate(policy, args):
     at most 300 steps each: observe, ask for a chunk of Tp targets on S^2, execute its first Ta.
     Returns the coverage score (%), the per-episode scores and the first episode's states."""
     n = getattr(args, "episodes", 0) or EVAL_EPISODES
-    envs = [PushTEnv(max_steps=EVAL_STEPS) for _ in range(n)]
+    envs = [PushTEnv(observation_kind(args), max_steps=EVAL_STEPS) for _ in range(n)]
     history = [[e.reset(seed=EVAL_SEED + i)[0]] * To for i, e in enumerate(envs)]
     best, done = np.zeros(n), np.zeros(n, bool)
     first = [envs[0].state]
     for _ in range(0, EVAL_STEPS, Ta):
         live = np.flatnonzero(~done)
-        chunk = policy(np.stack([np.stack(history[i][-To:]) for i in live]))  # (B, Tp, 3)
+        chunk = policy(batch([stack(history[i][-To:]) for i in live]))  # (B, Tp, 3)
         for row, i in enumerate(live):
             for target in chunk[row, :Ta]:
                 obs, reward, terminated, truncated, _ = envs[i].step(target)

@@ -85,15 +85,15 @@ def test_env_is_deterministic_for_a_seed_and_resets_as_diffusion_policy():
     np.testing.assert_allclose(env.state[2:], expected[2:], atol=1e-9)  # the agent has moved for 10 ms already
 
 
-def test_image_observation_shows_the_goal_and_image_training_is_refused_by_name():
+def test_image_observation_shows_the_goal_and_an_unknown_kind_is_refused_by_name():
     env = pusht.PushTEnv(obs_type="image")
     obs, _ = env.reset(options={"state": [60.0, 60.0, 400.0, 100.0, 0.0]})
     assert obs["image"].shape == (96, 96, 3) and obs["image"].dtype == np.uint8
     gx, gy = (pusht.to_world(pusht.GOAL_POSE, np.array([0.0, 45.0])) * 96 / 512).astype(int)
     assert tuple(obs["image"][gy, gx]) == (144, 238, 144)  # green goal at its centre of gravity
     assert tuple(obs["image"][int(60 * 96 / 512), int(60 * 96 / 512)]) == (65, 105, 225)  # blue agent
-    with pytest.raises(ValueError, match="pusht_obs='image' needs the ResNet-18"):
-        pusht.training_data(types.SimpleNamespace(pusht_obs="image", pusht_data="x.npz"))
+    with pytest.raises(ValueError, match="pusht_obs must be 'state' or 'image'"):
+        pusht.training_data(types.SimpleNamespace(pusht_obs="rgbd", pusht_data="x.npz"))
 
 
 def test_windows_pad_within_each_episode():
@@ -198,3 +198,24 @@ def test_pusht_table_benchmark_runs_end_to_end(tmp_path, demos):
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     assert set(table["table"]) == {"rfmp"} and len(table["table"]["rfmp"]) == 4
     assert table["expert"] > 90 and table["steps"] == {"rfmp": 2}
+
+
+def test_image_training_data_are_the_frames_of_the_recorded_states(demos):
+    obs, chunks = pusht.training_data(types.SimpleNamespace(pusht_obs="image", pusht_data=str(demos)))
+    states_obs, state_chunks = pusht.training_data(types.SimpleNamespace(pusht_obs="state", pusht_data=str(demos)))
+    data = pusht.load_replay(demos)
+    np.testing.assert_array_equal(chunks, state_chunks)
+    assert obs["image"].shape == (len(chunks), 2, 96, 96, 3) and obs["image"].dtype == np.uint8
+    np.testing.assert_array_equal(obs["state"], states_obs[:, :, 18:20])  # the agent position
+    k = 5  # window k stacks steps k-1 and k of the first episode
+    np.testing.assert_array_equal(obs["image"][k, 1], pusht.render_state(data["state"][k]))
+    np.testing.assert_array_equal(obs["image"][k, 0], pusht.render_state(data["state"][k - 1]))
+
+
+def test_train_then_eval_on_pusht_images(tmp_path, demos):
+    run("train.py", "--task", "pusht", "--pusht-obs", "image", "--method", "rmfp-x1", "--pusht-data", str(demos),
+        "--max-steps", "2", "--batch-size", "4", *TINY, "--out", str(tmp_path))
+    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "2", "--threads", "1")
+    assert "(pusht, step 2)" in out and "RMF-x1" in out
+    results = json.loads((tmp_path / "eval.json").read_text())["results"]
+    assert len(results[0]["per_episode"]) == 2 and results[0]["coverage"] == pytest.approx(100 * np.mean(results[0]["per_episode"]))
