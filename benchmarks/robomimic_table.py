@@ -134,10 +134,11 @@ def main(argv=None):
     ceiling = expert_ceiling(data)
     steps = {m: runs[m]["step"] for m in args.methods}
     horizon = args.horizon or robomimic.HORIZON
+    budgets = ", ".join(f"{PAPER_NAMES.get(m, m)} {s} steps" for m, s in steps.items())
     print(f"\n{TABLE_NAME[args.task]}, state observations, success rate (%) over {args.episodes} episodes of at most "
-          f"{horizon} steps, {epochs} epochs per run ({', '.join(f'{PAPER_NAMES.get(m, m)} {s} steps' for m, s in steps.items())}), "
-          f"seed {args.seed} ({time.time() - start:.0f} s); ours, paper's in brackets"
-          + ("; the expert on its recording:" if ceiling is not None else ":") + "\n" + format_table(args.task, table, ceiling))
+          f"{horizon} steps, {epochs} epochs per run ({budgets}), seed {args.seed} ({time.time() - start:.0f} s); "
+          "ours, paper's in brackets" + ("; the expert on its recording:" if ceiling is not None else ":") + "\n"
+          + format_table(args.task, table, ceiling))
     for m in args.methods:
         if times[m]:
             print(f"  {PAPER_NAMES.get(m, m)}: train {times[m]['train_s']:.0f} s, eval {times[m]['eval_s']:.0f} s")

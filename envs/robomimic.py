@@ -150,7 +150,8 @@ class RobomimicEnv:
 
 def write_hdf5(path, demos, env_arguments, attrs=None):
     """Demonstrations in robomimic's layout, atomically. demos: a list of dicts with "obs" {key: (T, ...)},
-    "next_obs", "actions" (T, D), "rewards" (T,), "dones" (T,), "states" (T, S), optional "attrs" (stored on the demo); attrs are stored on `data`."""
+    "next_obs", "actions" (T, D), "rewards" (T,), "dones" (T,), "states" (T, S), optional "attrs" (stored on the
+    demo); attrs are stored on `data`."""
     import h5py
 
     from atomic import write_atomically
@@ -169,7 +170,8 @@ def write_hdf5(path, demos, env_arguments, attrs=None):
                     group.attrs[name] = value
                 for part in ("obs", "next_obs"):
                     for key, value in demo[part].items():
-                        group.create_dataset(f"{part}/{key}", data=value, compression="gzip" if value.ndim == 4 else None)
+                        compression = "gzip" if value.ndim == 4 else None  # camera frames
+                        group.create_dataset(f"{part}/{key}", data=value, compression=compression)
                 for key in ("actions", "rewards", "dones", "states"):
                     group.create_dataset(key, data=demo[key])
 

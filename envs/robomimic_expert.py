@@ -15,13 +15,14 @@ trash bin, then waits at the handover point; meanwhile robot0 lifts the lid off 
 its table, grasps the hammer's handle a little off its centre, lifts it, turns it so the handle points along +y,
 and holds it over the gap between the tables; robot1 grasps the other end of the handle (nearer the middle when the
 heavy head is on robot0's side, so that it does not carry the hammer by a long lever), robot0 lets go and backs
-off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it. Tool Hang: no expert yet (see `toolhang_script`).
+off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it. Tool Hang: no
+expert yet (see `toolhang_script`).
 
 Demonstrations follow robomimic: at each step the observation before the step, the action, reward, done (1 at
 success) and the flattened MuJoCo state; an episode ends 10 steps after the task first succeeds, or at 700
 steps. Episode e starts from RobomimicEnv.reset(seed + e); each draws a small style from its seed (the lift
-height, where the lid goes down, the handover height), so demonstrations of one scene differ. Written atomically in robomimic's hdf5 layout,
-with only the successful episodes unless --keep-failures.
+height, where the lid goes down, the handover height), so demonstrations of one scene differ. Written atomically
+in robomimic's hdf5 layout, with only the successful episodes unless --keep-failures.
 
 Exports: Arm, transport_script, toolhang_script, expert_episode, generate, Args, main.
 """
@@ -249,8 +250,8 @@ def generate(task, path, episodes=20, seed=0, cameras=False, keep_failures=False
             demos.append(demo)
     if not demos:
         raise RuntimeError(f"the {task} expert succeeded in none of {episodes} episodes; nothing written to {path}")
-    write_hdf5(path, demos, env_args(task, cameras), {"expert_episodes": episodes, "expert_successes": int(sum(successes)),
-                                                     "expert_seed": seed})
+    attrs = {"expert_episodes": episodes, "expert_successes": int(sum(successes)), "expert_seed": seed}
+    write_hdf5(path, demos, env_args(task, cameras), attrs)
     return np.array(successes)
 
 
@@ -280,8 +281,8 @@ def main(argv=None):
     out = args.out or default_data(args.task)
     start = time.time()
     success = generate(args.task, out, args.episodes, args.seed, args.cameras, args.keep_failures)
-    print(f"{args.task}: {len(success)} episodes in {time.time() - start:.0f} s, expert success {100 * success.mean():.1f}% "
-          f"({int(success.sum())}/{len(success)}); written {out}")
+    print(f"{args.task}: {len(success)} episodes in {time.time() - start:.0f} s, expert success "
+          f"{100 * success.mean():.1f}% ({int(success.sum())}/{len(success)}); written {out}")
 
 
 if __name__ == "__main__":

@@ -108,7 +108,8 @@ def synthetic_demos(task, lengths, seed=0, image=None):
     dims = {"eef_pos": 3, "eef_quat": 4, "gripper_qpos": 2}
     demos = []
     for e, n in enumerate(lengths):
-        obs = {k: rng.normal(size=(n, dims.get(k.partition("_")[2], OBJECT_DIM[task]))) for k in robomimic.state_keys(task)}
+        obs = {k: rng.normal(size=(n, dims.get(k.partition("_")[2], OBJECT_DIM[task])))
+               for k in robomimic.state_keys(task)}
         obs["object"][:, 0] = 1000 * e + np.arange(n)
         if image:
             obs[image] = rng.integers(0, 256, (n, 8, 8, 3), dtype=np.uint8)
@@ -289,3 +290,23 @@ def test_table_script_trains_and_evaluates_on_transport(tmp_path):
     scores = json.loads((tmp_path / "table" / "rmfp-v-seed0" / "eval.json").read_text())
     assert scores["step"] == 1 and scores["config"]["task"] == "transport"  # 40 windows: one batch, one step
     assert [r["nfe"] for r in scores["results"]] == [1, 2, 5, 10] and all(r["steps"] == [8] for r in scores["results"])
+
+
+def test_train_on_transport_cameras(tmp_path):
+    """--robomimic-obs image: the state and the four cameras of every window go through train.py to a checkpoint
+    whose network has one ResNet-18 per camera, and the rebuilt policy maps such a stack to a chunk."""
+    from policy import load_checkpoint, policy_from_checkpoint
+
+    cams = robomimic.camera_keys("transport")
+    demos = synthetic_demos("transport", [6, 6], image=cams[0])
+    for demo in demos:
+        demo["obs"].update({k: demo["obs"][cams[0]] for k in cams[1:]})
+    robomimic.write_hdf5(tmp_path / "images.hdf5", demos, robomimic.env_args("transport", cameras=True))
+    run("train.py", "--task", "transport", "--robomimic-obs", "image", "--method", "rfmp", "--robomimic-data",
+        str(tmp_path / "images.hdf5"), "--max-steps", "1", "--batch-size", "4", *TINY, "--out", str(tmp_path / "run"))
+    checkpoint = load_checkpoint(tmp_path / "run" / "ckpt.pt")
+    assert checkpoint["net"]["cameras"] == {k: [8, 8] for k in cams} and checkpoint["net"]["obs_dim"] == 59
+    views, _ = robomimic.training_data(types.SimpleNamespace(task="transport", robomimic_obs="image",
+                                                             robomimic_data=str(tmp_path / "images.hdf5")))
+    chunk = policy_from_checkpoint(checkpoint)({k: v[:3] for k, v in views.items()}, 2)
+    assert chunk.shape == (3, 16, 14) and np.isfinite(chunk).all()
