@@ -43,7 +43,7 @@ class NetArgs:
 @dataclasses.dataclass
 class Args:
     task: str = "lasa"
-    """benchmark to train on: lasa (spherical LASA) or pusht (spherical Push-T)"""
+    """benchmark to train on: lasa (spherical LASA), pusht (spherical Push-T) or yam (the real arm's recordings)"""
     method: str = "rmfp-x1"
     """rmfp-x1 (endpoint head), rmfp-v (velocity head), or a baseline: rfmp, rdp-eps, rdp-x, dp"""
     shape: str = "WShape"
@@ -53,6 +53,12 @@ class Args:
     or Diffusion Policy's pusht_cchi_v7_replay.zarr"""
     pusht_obs: str = "state"
     """Push-T observation: state (9 block keypoints and the agent position); image needs the ResNet-18 encoder"""
+    yam_data: str = "data/yam"
+    """YAM demonstrations: the folder robot/record.py writes"""
+    yam_obs: str = "cameras"
+    """YAM observation: cameras (proprioception and both cameras) or state (proprioception only)"""
+    yam_holdout: int = 0
+    """YAM episodes (the last ones of --yam-data) left out of training for eval.py's open-loop score"""
     epochs: int = 0
     """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht)"""
     batch_size: int = 64

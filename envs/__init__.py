@@ -10,7 +10,7 @@
 """
 import importlib
 
-TASKS = ("lasa", "pusht")
+TASKS = ("lasa", "pusht", "yam")
 
 
 def load(task):

@@ -11,7 +11,7 @@ tau = kp (p_des - p) + kd (v_des - v) + tau_ff, clamped to its T_MAX. Joint dyna
 J dv/dt = tau + tau_hand - g(q) - b v, integrated by semi-implicit Euler in steps of at most 0.5 ms up to the
 wall-clock time of each event, with hard stops 0.1 rad past the joint limits; g is an optional gravity
 function (the torque needed to hold the arm, as MuJoCo's qfrc_bias), tau_hand = K (q_hand(t) - q) - D v an
-optional scripted hand (`guide`) that moves the arm as a person would. A motor that receives no command for
+optional scripted hand (`guide`), K = 5 Nm/rad, D = 0.5 Nm s/rad, that moves the arm as a person would. A motor that receives no command for
 `command_timeout` (0.4 s, as the real motors' default) reports lost communication (0xD) and only damps.
 
 Faults (`inject(kind, motor, ...)`), each from its onset until `clear()`:
@@ -37,7 +37,7 @@ from robot.yam import JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES
 FAULTS = ("drop", "late", "truncate", "corrupt", "jump", "error", "silent", "bus_cut")
 INERTIA = np.array([0.05, 0.05, 0.03, 0.01, 0.005, 0.005, 0.005])  # kg m^2 seen by each motor
 FRICTION = np.array([0.2, 0.2, 0.2, 0.05, 0.02, 0.02, 0.02])  # Nm s/rad
-HAND_STIFFNESS, HAND_DAMPING, TIMEOUT_KD = 20.0, 1.0, 1.0
+HAND_STIFFNESS, HAND_DAMPING, TIMEOUT_KD = 5.0, 0.5, 1.0
 
 
 class SimArm:
@@ -61,7 +61,8 @@ class SimArm:
         self.faults = {}  # motor index (or "bus") -> (kind, params)
         self.received = []  # (time, arbitration ID, data bytes) of every frame a motor got
         self._late = []  # (due time, message)
-        self._bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False)
+        # the replies keep the timestamps the motors give them, in the simulator's clock
+        self._bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False, preserve_timestamps=True)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = None
@@ -90,10 +91,18 @@ class SimArm:
     def __exit__(self, *exc):
         self.stop()
 
-    def guide(self, hand):
-        """Let a scripted hand move the arm: hand(t) -> (7,) positions it pulls toward, t seconds since start."""
+    def guide(self, hand, ramp=1.5):
+        """Let a scripted hand move the arm: hand(t) -> (7,) positions, t seconds from now; the hand pulls toward
+        them, blended in from where the arm is over the first `ramp` seconds (a smoothstep)."""
         with self._lock:
-            self.hand = hand
+            start, t0 = self.position.copy(), self._t
+
+            def pulled(t):
+                t = t - t0
+                blend = min(1.0, t / ramp) if ramp > 0 else 1.0
+                blend = blend * blend * (3 - 2 * blend)
+                return start + blend * (hand(t) - start)
+            self.hand = pulled if hand is not None else None
 
     def inject(self, kind, motor=0, **params):
         """Start a fault on motor index `motor` (0..6; ignored by bus_cut); returns its onset time."""
@@ -150,12 +159,13 @@ class SimArm:
                 while self._late and self._late[0][0] <= now:
                     self._bus.send(self._late.pop(0)[1])
             if message is None:
-                return
+                break
             message = self._bus.recv(timeout=0)
+        with self._lock:  # after the frames that waited: a simulator starved of CPU does not time out by itself
+            timed_out = self.enabled & (self.error == 1) & (self.clock() - self.last_command > self.command_timeout)
+            self.error[timed_out] = 0xD
 
     def _integrate(self, now):
-        timed_out = self.enabled & (now - self.last_command > self.command_timeout)
-        self.error[timed_out & (self.error == 1)] = 0xD
         driving = self.enabled & (self.error == 1)
         damping = self.enabled & (self.error == 0xD)
         pd, vd, kp, kd, tau_ff = self.command.T
@@ -166,7 +176,7 @@ class SimArm:
             tau = np.where(driving, tau, np.where(damping, -TIMEOUT_KD * v, 0.0))
             total = tau - FRICTION * v
             if self.hand is not None:
-                total = total + HAND_STIFFNESS * (self.hand(self._t - self._t0) - p) - HAND_DAMPING * v
+                total = total + HAND_STIFFNESS * (self.hand(self._t) - p) - HAND_DAMPING * v
             if self.gravity is not None:
                 total[:6] -= self.gravity(p[:6])
             v = v + dt * total / INERTIA
@@ -218,8 +228,45 @@ class SimArm:
             data = data[:params.get("length", 4)]
         elif kind == "corrupt":
             data = bytes([data[0] ^ 0x08]) + data[1:]
-        message = can.Message(arbitration_id=MOTOR_IDS[i] + damiao.REPLY_OFFSET, data=data, is_extended_id=False)
+        message = can.Message(timestamp=now, arbitration_id=MOTOR_IDS[i] + damiao.REPLY_OFFSET, data=data,
+                              is_extended_id=False)
         if kind == "late":
-            self._late.append((now + params.get("delay", 0.1), message))
+            message.timestamp = now + params.get("delay", 0.1)
+            self._late.append((message.timestamp, message))
         else:
             self._bus.send(message)
+
+
+def scripted_hand(seed, limits=JOINT_LIMITS):
+    """A smooth demonstration for the scripted hand: hand(t) -> (7,), each joint a slow sum of two sines inside
+    the middle half of its range, the gripper closing and opening; different for every seed."""
+    rng = np.random.default_rng(seed)
+    centre, half = limits.mean(1), (limits[:, 1] - limits[:, 0]) / 4
+    amplitude, frequency, phase = rng.uniform(0.3, 1.0, (2, 6)) * half / 2, rng.uniform(0.1, 0.4, (2, 6)), \
+        rng.uniform(0, 2 * np.pi, (2, 6))
+    grip_period = rng.uniform(2.0, 4.0)
+
+    def hand(t):
+        q = centre + (amplitude * np.sin(2 * np.pi * frequency * t + phase)).sum(0)
+        return np.concatenate([q, [1.0 if (t / grip_period) % 1 < 0.5 else 0.2]])
+    return hand
+
+
+def sim_cameras(sim, fps=30.0):
+    """Fake front and wrist cameras that see the simulated arm: the front one a dot at (j1, j2) on a gradient,
+    the wrist one a colour set by j5 and the gripper; 120 x 160 frames, as {"front": ..., "wrist": ...}."""
+    from robot.cameras import FakeCamera
+    rows, cols = np.mgrid[0:120, 0:160]
+
+    def front():
+        q = sim.position
+        image = np.stack([rows * 2, cols * 1.5, np.full_like(rows, 80)], -1).astype(np.uint8)
+        r, c = 60 + 40 * np.tanh(q[1] - 1.8), 80 + 60 * np.tanh(q[0] - 0.26)
+        image[(rows - r) ** 2 + (cols - c) ** 2 < 100] = 255
+        return image
+
+    def wrist():
+        q = sim.position
+        colour = np.array([128 + 100 * np.tanh(q[4]), 40 + 200 * np.clip(q[6] / 2, 0, 1), 128], np.uint8)
+        return np.broadcast_to(colour, (120, 160, 3)).copy()
+    return {"front": FakeCamera(front, fps, "front"), "wrist": FakeCamera(wrist, fps, "wrist")}

@@ -28,6 +28,7 @@ Exports: JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES, NAMES, ArmConfig, ArmState, Unsaf
 MujocoGravity.
 """
 import dataclasses
+import math
 import threading
 import time
 
@@ -99,9 +100,10 @@ class ArmHalted(RuntimeError):
 
 
 class YAM:
-    """The arm on a python-can bus: SocketCAN `channel` (can0) or an existing `bus`; see the module docstring."""
+    """The arm on a python-can bus: SocketCAN `channel` (can0), or an existing `bus` (shut down by close() only
+    if close_bus); `gravity` q (6,) -> tau (6,), e.g. a MujocoGravity; see the module docstring."""
 
-    def __init__(self, channel="can0", bus=None, config=None, gravity=None, clock=time.monotonic):
+    def __init__(self, channel="can0", bus=None, config=None, gravity=None, clock=time.monotonic, close_bus=False):
         self.config = config or ArmConfig()
         c = self.config
         if len(c.kp) != 7 or len(c.kd) != 7 or len(c.damping_kd) != 7 or len(c.passive_kd) != 7:
@@ -114,7 +116,7 @@ class YAM:
             bus = can.Bus(channel=channel, interface="socketcan", bitrate=1_000_000)
             self._owns_bus = True
         else:
-            self._owns_bus = False
+            self._owns_bus = close_bus
         self._bus, self.gravity, self.clock = bus, gravity, clock
         lo, hi = sorted((c.gripper_closed, c.gripper_open))
         self.limits = np.concatenate([JOINT_LIMITS, [[lo, hi]]])  # (7, 2) motor positions
@@ -127,6 +129,7 @@ class YAM:
         n = len(MOTOR_IDS)
         self._position, self._velocity, self._torque = np.zeros(n), np.zeros(n), np.zeros(n)
         self._temperature, self._error, self._stamp = np.zeros((n, 2)), np.zeros(n, int), np.full(n, -np.inf)
+        self._reply_time = np.full(n, -np.inf)  # the bus's timestamp of each motor's last reply
         self._target = self._command = None  # (7,) motor positions
         self._mode, self._phase = "position", "off"  # phase: off, running, damping, disabled
 
@@ -161,10 +164,9 @@ class YAM:
             self._thread = threading.Thread(target=self._loop, name="yam-control", daemon=True)
             self._thread.start()
 
-    def command(self, joints, gripper):
-        """Set the target: joints (6,) rad, gripper opening in [0, 1]. Refused (UnsafeCommand) if not finite or
-        beyond a limit by more than the margin; clipped onto the limits within it."""
-        self._check_running()
+    def check(self, joints, gripper):
+        """The safety layer's verdict on a target without sending it: the (7,) target (joints, gripper opening)
+        clipped onto the limits, or UnsafeCommand if it is not finite or beyond a limit by more than the margin."""
         target = np.concatenate([np.asarray(joints, dtype=np.float64).reshape(-1), np.ravel([gripper]).astype(float)])
         if target.shape != (7,):
             raise UnsafeCommand(f"a command is 6 joint positions and a gripper opening, got {target.shape[0] - 1} "
@@ -178,7 +180,13 @@ class YAM:
             i = outside[0]
             raise UnsafeCommand(f"refused {NAMES[i]} = {target[i]:.4f}, outside [{limits[i, 0]}, {limits[i, 1]}] "
                                 f"by more than the margin {m}")
-        target = np.clip(target, limits[:, 0], limits[:, 1])
+        return np.clip(target, limits[:, 0], limits[:, 1])
+
+    def command(self, joints, gripper):
+        """Set the target: joints (6,) rad, gripper opening in [0, 1]. Refused (UnsafeCommand) if not finite or
+        beyond a limit by more than the margin; clipped onto the limits within it."""
+        self._check_running()
+        target = self.check(joints, gripper)
         target[6] = self._gripper_position(target[6])
         with self._lock:
             self._target, self._mode = target, "position"
@@ -308,13 +316,14 @@ class YAM:
                 return self._request_halt(f"{name} reported error {reply.error:#x} "
                                           f"({damiao.ERRORS.get(reply.error, 'unknown')})")
             v_max = damiao.MOTORS[self.motor_types[i]][1]
-            if abs(reply.position - self._position[i]) > v_max * (now - self._stamp[i]) + 0.05:
+            elapsed = message.timestamp - self._reply_time[i]  # between the bus's timestamps of the two replies
+            if abs(reply.position - self._position[i]) > v_max * elapsed + 0.05:
                 return self._request_halt(f"implausible reply from {name}: position jumped from "
                                           f"{self._position[i]:.3f} to {reply.position:.3f} rad")
         with self._lock:
             self._position[i], self._velocity[i], self._torque[i] = reply.position, reply.velocity, reply.torque
             self._temperature[i] = reply.mosfet_temperature, reply.rotor_temperature
-            self._error[i], self._stamp[i] = reply.error, now
+            self._error[i], self._stamp[i], self._reply_time[i] = reply.error, now, message.timestamp
 
     def _check_fresh(self):
         age = self.clock() - self._stamp
@@ -347,7 +356,7 @@ class YAM:
     def _send_mit(self, i, p, v, kp, kd, tau):
         """The last check before a command frame goes out; a frame that fails it is not sent, and the arm halts."""
         c = self.config
-        finite = all(np.isfinite(x) for x in (p, v, kp, kd, tau))
+        finite = all(math.isfinite(x) for x in (p, v, kp, kd, tau))
         if kp > 0:  # a position frame: the motor will pull toward p
             tolerance = 1e-9
             problem = (not finite and "not finite"

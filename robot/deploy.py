@@ -1,0 +1,163 @@
+"""Run a trained policy on the YAM arm in closed loop: python -m robot.deploy --ckpt PATH --can can0
+[--nfe 1] [--hz 10] [--steps N] [--dry-run] [--sim].
+
+Every 1 / hz seconds: observe (the proprioception and the newest frame of each camera, resized to the
+training size), and every Ta steps ask the policy for a chunk of Tp targets from the last To observations;
+the step's target of the current chunk goes through the driver's safety layer (robot/yam.py) to the control
+loop, which walks the arm toward it at no more than --max-velocity. A target the safety layer refuses (not
+finite, beyond a joint limit) stops the run: the arm damps, then disables, and the reason is printed.
+Ctrl-C does the same. --dry-run enables the arm and holds it where it is, and prints each target the
+safety layer would pass instead of sending it. --sim runs on simulated motors (robot/sim.py) and fake cameras.
+"""
+import collections
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+import torch
+
+import cli
+from policy import load_checkpoint, policy_from_checkpoint
+from robot.yam import ArmConfig, ArmHalted, MujocoGravity, UnsafeCommand, YAM
+
+
+@dataclasses.dataclass
+class Args:
+    ckpt: str = ""
+    """checkpoint of a policy trained with train.py --task yam"""
+    can: str = "can0"
+    """SocketCAN interface of the arm"""
+    nfe: int = 1
+    """network evaluations per chunk"""
+    hz: float = 10.0
+    """control rate: one target per 1 / hz seconds (the recording rate)"""
+    steps: int = 0
+    """stop after this many steps (0: until Ctrl-C)"""
+    dry_run: bool = False
+    """hold the arm where it is and print the targets instead of sending them"""
+    max_velocity: float = 0.5
+    """fastest the commanded joint positions move (rad/s)"""
+    reply_timeout: float = 0.025
+    """the driver's deadline for motor replies (s)"""
+    rate_hz: float = 250.0
+    """rate of the driver's command loop"""
+    gravity_model: str = ""
+    """MuJoCo XML of the arm for the gravity feed-forward (needs mujoco); empty: none"""
+    front: str = "orbbec"
+    """external camera: orbbec, realsense or uvc"""
+    wrist: str = "realsense"
+    """wrist camera: realsense, orbbec or uvc"""
+    front_index: int = 0
+    """OpenCV index of the front camera when it is uvc"""
+    wrist_index: int = 1
+    """OpenCV index of the wrist camera when it is uvc"""
+    image_size: tuple[int, ...] = ()
+    """height and width of the policy's frames (default: the recording's, from meta.json of the training data)"""
+    seed: int = 0
+    """seed of the prior samples"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)"""
+    sim: bool = False
+    """simulated motors on python-can's virtual bus and fake cameras"""
+
+
+def image_size(args, config):
+    if args.image_size:
+        if len(args.image_size) != 2:
+            raise ValueError(f"--image-size takes a height and a width, got {args.image_size}")
+        return tuple(args.image_size)
+    meta = pathlib.Path(config.get("yam_data", "")) / "meta.json"
+    if not meta.is_file():
+        raise FileNotFoundError(f"the training data's {meta} is not here to give the frame size; pass --image-size H W")
+    return tuple(json.loads(meta.read_text())["image_size"])
+
+
+def open_setup(args, cameras_needed):
+    """(arm, cameras, simulator or None); the arm not yet enabled."""
+    config = ArmConfig(max_velocity=args.max_velocity, reply_timeout=args.reply_timeout, rate_hz=args.rate_hz)
+    gravity = MujocoGravity(args.gravity_model) if args.gravity_model else None
+    if args.sim:
+        from robot.sim import SimArm, sim_cameras
+        sim = SimArm("yam-deploy").start()
+        return YAM(bus=sim.host_bus(), config=config, gravity=gravity, close_bus=True), \
+            (sim_cameras(sim) if cameras_needed else {}), sim
+    from robot.cameras import open_camera
+    cameras = {}
+    if cameras_needed:
+        options = {"uvc": lambda i: {"index": i}}
+        cameras = {"front": open_camera(args.front, **options.get(args.front, lambda i: {})(args.front_index)),
+                   "wrist": open_camera(args.wrist, **options.get(args.wrist, lambda i: {})(args.wrist_index))}
+    return YAM(args.can, config=config, gravity=gravity), cameras, None
+
+
+def main(argv=None):
+    args = cli.parse(Args, argv, description=__doc__)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    checkpoint = load_checkpoint(args.ckpt)
+    config = checkpoint["config"]
+    if config.get("task") != "yam":
+        raise ValueError(f"{args.ckpt} was trained on --task {config.get('task')}, not yam")
+    policy = policy_from_checkpoint(checkpoint)
+    obs_horizon, action_horizon = checkpoint["horizons"]["observation"], checkpoint["horizons"]["action"]
+    with_cameras = config.get("yam_obs", "cameras") == "cameras"
+    size = image_size(args, config) if with_cameras else None
+    generator = torch.Generator().manual_seed(args.seed)
+
+    arm, cameras, sim = open_setup(args, with_cameras)
+    history = collections.deque(maxlen=obs_horizon)
+    sent, refused, chunk, step = 0, None, None, 0
+    try:
+        for camera in cameras.values():
+            camera.start()
+        arm.enable()
+        period, wake, start = 1.0 / args.hz, time.monotonic(), time.monotonic()
+        while not args.steps or step < args.steps:
+            frame = {"state": arm.state().proprioception()}
+            for name, camera in cameras.items():
+                frame[name] = camera.latest(size=size, max_age=0.5)[1]
+            history.append(frame)
+            while len(history) < obs_horizon:  # the first observation repeated, as the training windows pad
+                history.appendleft(frame)
+            if step % action_horizon == 0:
+                if with_cameras:
+                    obs = {k: np.stack([h[k] for h in history])[None] for k in frame}
+                else:
+                    obs = np.stack([h["state"] for h in history])[None]
+                chunk = policy(obs, args.nfe, generator)[0]  # (Tp, 7)
+            target = chunk[step % action_horizon]
+            try:
+                safe = arm.check(target[:6], target[6])
+            except UnsafeCommand as error:
+                refused = str(error)
+                raise
+            if args.dry_run:
+                print(f"step {step}: would send joints {np.round(safe[:6], 4).tolist()} gripper {safe[6]:.3f}")
+            else:
+                arm.command(safe[:6], safe[6])
+                sent += 1
+            step += 1
+            wake += period
+            time.sleep(max(0.0, wake - time.monotonic()))
+        print(f"{step} steps in {time.monotonic() - start:.1f} s, {sent} targets sent")
+    except KeyboardInterrupt:
+        print(f"stopped by Ctrl-C after {step} steps; damping, then disabling", file=sys.stderr)
+    except UnsafeCommand:
+        print(f"policy output refused at step {step}: {refused}; damping, then disabling", file=sys.stderr)
+        raise ValueError(f"the policy's target at step {step} was refused: {refused}") from None
+    except ArmHalted as error:
+        raise ValueError(f"the arm halted at step {step}: {error}") from None
+    finally:
+        arm.close()
+        for camera in cameras.values():
+            camera.stop()
+        if sim is not None:
+            sim.stop()
+    return {"steps": step, "sent": sent}
+
+
+if __name__ == "__main__":
+    cli.run(main)
