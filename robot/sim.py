@@ -4,7 +4,7 @@ so that the driver, the recorder and the deployment run end to end without hardw
     sim = SimArm("yam-sim").start()          # seven motors on the virtual channel "yam-sim"
     arm = YAM(bus=sim.host_bus())            # the driver on the same channel
     sim.inject("error", motor=2, code=0xC)   # a fault from now on; returns its onset (time.monotonic)
-    sim.frames(after=t)                      # every frame the motors received since t, decoded
+    sim.frames(after=t)                      # every frame the motors received after t, decoded
 
 Each motor answers every frame it receives on motor ID + 0x10 and applies, while enabled, the MIT law
 tau = kp (p_des - p) + kd (v_des - v) + tau_ff, clamped to its T_MAX. Joint dynamics, per motor and independent:
@@ -120,13 +120,13 @@ class SimArm:
             self.faults.clear()
 
     def frames(self, after=-np.inf):
-        """The frames the motors received at or after `after`, decoded: dicts with t, motor (index), kind
+        """The frames the motors received after time `after`, decoded: dicts with t, motor (index), kind
         ('mit', 'enable', 'disable', 'zero', 'clear', 'bad') and for 'mit' p, v, kp, kd, tau."""
         out = []
         with self._lock:
             received = list(self.received)
         for t, arbitration_id, data in received:
-            if t < after:
+            if t <= after:
                 continue
             i = arbitration_id - MOTOR_IDS[0]
             code = damiao.decode_special(data)
