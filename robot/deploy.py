@@ -61,7 +61,10 @@ class Args:
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
     sim: bool = False
-    """simulated motors on python-can's virtual bus and fake cameras"""
+    """simulated motors on python-can's virtual bus and fake cameras (their command timeout is 0.4 s, or
+    --reply-timeout if longer)"""
+    sim_log: str = ""
+    """with --sim: write every frame the simulated motors received to this JSON file at the end"""
 
 
 def image_size(args, config):
@@ -81,7 +84,7 @@ def open_setup(args, cameras_needed):
     gravity = MujocoGravity(args.gravity_model) if args.gravity_model else None
     if args.sim:
         from robot.sim import SimArm, sim_cameras
-        sim = SimArm("yam-deploy").start()
+        sim = SimArm("yam-deploy", command_timeout=max(0.4, args.reply_timeout)).start()
         return YAM(bus=sim.host_bus(), config=config, gravity=gravity, close_bus=True), \
             (sim_cameras(sim) if cameras_needed else {}), sim
     from robot.cameras import open_camera
@@ -156,6 +159,8 @@ def main(argv=None):
             camera.stop()
         if sim is not None:
             sim.stop()
+            if args.sim_log:
+                pathlib.Path(args.sim_log).write_text(json.dumps(sim.frames()))
     return {"steps": step, "sent": sent}
 
 

@@ -68,7 +68,8 @@ class Args:
     rate_hz: float = 250.0
     """rate of the driver's command loop"""
     sim: bool = False
-    """use simulated motors on python-can's virtual bus, a scripted hand and fake cameras"""
+    """use simulated motors on python-can's virtual bus, a scripted hand and fake cameras (their command timeout
+    is 0.4 s, or --reply-timeout if longer)"""
     wait: bool = True
     """wait for Enter before each episode (always off with --sim)"""
 
@@ -141,13 +142,13 @@ def open_setup(args):
     sims = []
     if args.sim:
         from robot.sim import SimArm, sim_cameras
-        follower_sim = SimArm("yam-record-follower").start()
+        follower_sim = SimArm("yam-record-follower", command_timeout=max(0.4, args.reply_timeout)).start()
         sims.append(follower_sim)
         arm = YAM(bus=follower_sim.host_bus(), config=config, gravity=gravity, close_bus=True)
         cameras = sim_cameras(follower_sim)
         leader = None
         if args.source == "leader":
-            leader_sim = SimArm("yam-record-leader").start()
+            leader_sim = SimArm("yam-record-leader", command_timeout=max(0.4, args.reply_timeout)).start()
             sims.append(leader_sim)
             leader = YAM(bus=leader_sim.host_bus(), config=config, gravity=gravity, close_bus=True)
     else:

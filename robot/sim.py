@@ -144,7 +144,7 @@ class SimArm:
     # ----- the motors
     def _run(self):
         while not self._stop.is_set():
-            self.poll(timeout=0.001)
+            self.poll(timeout=0.01)
 
     def poll(self, timeout=0.0):
         """Answer every frame waiting on the bus (waiting up to `timeout` for the first), moving the joints up

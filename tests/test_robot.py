@@ -322,3 +322,209 @@ def test_mujoco_gravity_of_a_pendulum(tmp_path):
     gravity = MujocoGravity(tmp_path / "arm.xml")
     for q1 in (0.0, 0.7):  # 2 kg 0.5 m out along x, turning about y: holding it takes -m g l cos(q1) about y
         assert gravity([q1, 0, 0, 0, 0, 0])[0] == pytest.approx(-2 * 9.81 * 0.5 * np.cos(q1), rel=1e-4)
+
+
+# ----- cameras
+def test_fake_camera_keeps_the_newest_timestamped_frame_resized():
+    counter = itertools.count()
+    camera = FakeCamera(lambda: np.full((48, 64, 3), next(counter) % 256, np.uint8), fps=200).start()
+    try:
+        stamp, image = camera.latest(size=(24, 32))
+        assert image.shape == (24, 32, 3) and image.dtype == np.uint8 and stamp <= time.monotonic()
+        time.sleep(0.05)
+        later, newer = camera.latest()
+        assert later > stamp and newer.shape == (48, 64, 3) and newer[0, 0, 0] > image[0, 0, 0]
+    finally:
+        camera.stop()
+    assert not camera._thread.is_alive()
+    time.sleep(0.06)
+    with pytest.raises(RuntimeError, match="newest frame is .* old"):
+        camera.latest(max_age=0.05)
+
+
+def test_a_camera_that_fails_says_so_and_missing_sdks_say_what_to_install(monkeypatch):
+    broken = FakeCamera(lambda: 1 / 0, name="wrist").start()
+    with pytest.raises(RuntimeError, match="camera wrist failed: ZeroDivisionError"):
+        broken.latest(wait=1.0)
+    broken.stop()
+    for module, camera, hint in (("pyrealsense2", RealSense(), "pip install pyrealsense2"),
+                                 ("pyorbbecsdk", Orbbec(), "pyorbbecsdk"), ("cv2", UVC(0), "pip install opencv-python")):
+        monkeypatch.setitem(sys.modules, module, None)  # as if not installed
+        with pytest.raises(ImportError, match=hint):
+            camera.start()
+
+
+# ----- the recording format and its loader
+def fake_episode(n, size=(8, 8), seed=0):
+    rng = np.random.default_rng(seed)
+    state = np.clip(rng.uniform(JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1], (n, 6)), -2, 2)
+    steps = [{"state": np.append(s, 0.5), "velocity": np.zeros(7), "torque": np.zeros(7), "time": np.float64(k),
+              "front": np.full((*size, 3), k, np.uint8), "front_time": np.float64(k),
+              "wrist": np.full((*size, 3), 100 + k, np.uint8), "wrist_time": np.float64(k)}
+             for k, s in enumerate(state)]
+    for now, following in zip(steps, steps[1:] + steps[-1:]):
+        now["action"] = following["state"]
+    return steps
+
+
+def test_episodes_are_written_atomically_and_read_back_as_training_windows(tmp_path, monkeypatch):
+    meta = {"format": record.FORMAT, "hz": 10.0, "image_size": [8, 8], "cameras": ["front", "wrist"],
+            "state": list(record.NAMES), "action": list(record.NAMES), "source": "hand"}
+    record.write_meta(tmp_path, meta)
+    first, second = fake_episode(5), fake_episode(3, seed=1)
+    record.save_episode(tmp_path, 0, first)
+    record.save_episode(tmp_path, record.next_index(tmp_path), second)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episode_0000.npz", "episode_0001.npz", "meta.json"]
+    with pytest.raises(ValueError, match="recorded with other hz"):
+        record.write_meta(tmp_path, {**meta, "hz": 30.0})
+    # a crash while saving leaves the episodes before it whole and no temporary file
+    monkeypatch.setattr(np, "savez_compressed", lambda f, **a: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        record.save_episode(tmp_path, 2, first)
+    monkeypatch.undo()
+    assert len(list(tmp_path.iterdir())) == 3
+    args = types.SimpleNamespace(yam_data=str(tmp_path), yam_obs="cameras", yam_holdout=0)
+    obs, chunks = yam_env.training_data(args)
+    assert obs["state"].shape == (8, 2, 7) and obs["front"].shape == (8, 2, 8, 8, 3) and chunks.shape == (8, 16, 7)
+    # step 1 of episode 0 sees steps 0, 1; its chunk is the actions 1.. clamped to the episode's last
+    np.testing.assert_array_equal(obs["front"][1, :, 0, 0, 0], [0, 1])
+    np.testing.assert_array_equal(obs["wrist"][5, :, 0, 0, 0], [100, 100])  # episode 1 starts again
+    np.testing.assert_allclose(chunks[1, :4], [s["action"] for s in first[1:5]])
+    np.testing.assert_allclose(chunks[1, 4:], np.repeat(first[4]["action"][None], 12, 0))
+    state_obs, _ = yam_env.training_data(types.SimpleNamespace(**{**vars(args), "yam_obs": "state"}))
+    np.testing.assert_allclose(state_obs, obs["state"])
+    held = types.SimpleNamespace(**{**vars(args), "yam_holdout": 1})
+    assert yam_env.training_data(held)[1].shape == (5, 16, 7)
+    with pytest.raises(ValueError, match="python -m robot.deploy"):
+        yam_env.evaluate(lambda o: None, args)
+    perfect = yam_env.evaluate(lambda o: np.repeat(np.asarray(o["state"])[:, -1:, :], 16, 1), held)
+    assert perfect["chunks"] == 1 and perfect["gripper_error"] == 0.0  # one chunk start in a 3-step episode
+    # the hold-still policy's error: the mean of |action_k - state_0| over the Ta = 8 executed steps, the
+    # episode's 3 actions then its last one repeated, as the windows clamp
+    expected = np.mean([np.abs(second[k]["action"][:6] - second[0]["state"][:6]) for k in (0, 1, 2, 2, 2, 2, 2, 2)])
+    assert perfect["joint_error"] == pytest.approx(expected)
+
+
+def test_the_loader_names_what_is_wrong(tmp_path):
+    with pytest.raises(FileNotFoundError, match="python -m robot.record --out"):
+        yam_env.load_episodes(tmp_path / "none")
+    (tmp_path / "meta.json").write_text(json.dumps({"format": "rmfp-yam-v1", "image_size": [8, 8]}))
+    with pytest.raises(FileNotFoundError, match="no episode_"):
+        yam_env.load_episodes(tmp_path)
+    steps = fake_episode(4)
+    for s in steps:
+        s["front"] = s["front"][:4]
+    record.save_episode(tmp_path, 0, steps)
+    with pytest.raises(ValueError, match=r"episode_0000.npz: front must be \(4, 8, 8, 3\), got \(4, 4, 8, 3\)"):
+        yam_env.load_episodes(tmp_path)
+    (tmp_path / "episode_0000.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="episode_0000.npz is not a readable episode"):
+        yam_env.load_episodes(tmp_path)
+    with pytest.raises(ValueError, match="yam_obs must be"):
+        yam_env.stack([fake_episode(2)[0]], "pixels")
+
+
+# ----- record -> train -> deploy, as a user types them
+SIM = ["--sim", "--rate-hz", "100", "--reply-timeout", "1.0"]  # deadlines for a shared CI machine, see the top
+TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1",
+        "--batch-size", "8", "--ema-decay", "0.5"]
+
+
+def run(*command, check=True, **options):
+    result = subprocess.run([sys.executable, *command], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                            **options)
+    if check and result.returncode:
+        raise AssertionError(f"{' '.join(command)} failed:\n{result.stdout}\n{result.stderr}")
+    return result
+
+
+def test_record_train_deploy_end_to_end_on_the_simulated_arm(tmp_path):
+    data = tmp_path / "demos"
+    out = run("-m", "robot.record", "--out", str(data), "--episodes", "2", "--seconds", "2.5", "--image-size", "16",
+              "16", *SIM).stdout
+    assert "2 episodes saved" in out
+    meta, episodes = yam_env.load_episodes(data)
+    assert meta["source"] == "leader" and [len(e["state"]) for e in episodes] == [25, 25]
+    moved = np.abs(np.diff(episodes[0]["state"], axis=0)).max(0)
+    assert (moved[:6] > 1e-3).all()  # the leader's hand moved every joint, and the follower followed
+    # the follower lags its leader by the tracking error only
+    assert np.abs(episodes[1]["state"][5:] - episodes[1]["action"][4:-1]).max() < 0.3
+    run("train.py", "--task", "yam", "--yam-data", str(data), "--yam-obs", "state", "--yam-holdout", "1",
+        "--max-steps", "40", *TINY, "--out", str(tmp_path / "run"))
+    ckpt = str(tmp_path / "run" / "ckpt.pt")
+    out = run("-m", "robot.deploy", "--ckpt", ckpt, "--steps", "12", "--threads", "1", "--sim-log",
+              str(tmp_path / "frames.json"), *SIM).stdout
+    assert "12 steps in" in out and "12 targets sent" in out
+    frames = json.loads((tmp_path / "frames.json").read_text())
+    assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))
+    assert [f["kind"] for f in frames[-7:]] == ["disable"] * 7
+    import eval as evaluate_script
+    scores = evaluate_script.main(["--ckpt", ckpt, "--nfe", "1", "--threads", "1"])
+    assert scores[0]["chunks"] == 4 and 0 < scores[0]["joint_error"] < 3  # 25 held-out steps: chunks at 0, 8, 16, 24
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A state-only YAM policy trained for 3 steps on a hand-made recording."""
+    folder = tmp_path_factory.mktemp("yam")
+    record.write_meta(folder / "data", {"format": record.FORMAT, "hz": 10.0, "image_size": [8, 8],
+                                        "cameras": ["front", "wrist"], "state": list(record.NAMES),
+                                        "action": list(record.NAMES), "source": "hand"})
+    record.save_episode(folder / "data", 0, fake_episode(12))
+    import train
+    return str(train.main(["--task", "yam", "--yam-data", str(folder / "data"), "--yam-obs", "state", "--max-steps",
+                           "3", *TINY, "--out", str(folder / "run")]))
+
+
+def reaching(state):
+    """Stands in for policy_from_checkpoint: a policy whose every target is a safe pose away from the start."""
+    return lambda obs, nfe, generator: np.tile([0.4, 0.8, 0.8, 0.1, 0.1, 0.1, 0.7], (len(obs), 16, 1))
+
+
+DEPLOYED = ArmConfig(rate_hz=100, max_velocity=0.5)
+SIM_LIMITS = np.concatenate([JOINT_LIMITS, [[0.0, 2.0]]])  # the gripper's motor range in the simulator
+
+
+class Interrupt:
+    """Stands in for robot.deploy's time module: Ctrl-C on the n-th sleep."""
+
+    def __init__(self, n):
+        self.n, self.monotonic = n, time.monotonic
+
+    def sleep(self, seconds):
+        self.n -= 1
+        if self.n == 0:
+            raise KeyboardInterrupt
+        time.sleep(seconds)
+
+
+def test_deploy_dry_run_sends_nothing_and_ctrl_c_damps_then_disables(checkpoint, tmp_path, monkeypatch, capsys):
+    from robot import deploy
+    monkeypatch.setattr(deploy, "time", Interrupt(4))
+    monkeypatch.setattr(deploy, "policy_from_checkpoint", reaching)
+    log = tmp_path / "frames.json"
+    result = deploy.main(["--ckpt", checkpoint, "--dry-run", "--threads", "1", "--sim-log", str(log), *SIM])
+    out, err = capsys.readouterr()
+    assert result == {"steps": 4, "sent": 0} and out.count("would send joints [0.4, 0.8, 0.8, 0.1") == 4
+    assert "stopped by Ctrl-C after 4 steps; damping, then disabling" in err
+    frames = json.loads(log.read_text())
+    position = [f for f in frames if f["kind"] == "mit" and f["kp"] > 0]
+    for i in range(7):  # held where it was enabled: every position frame of a motor the same
+        assert np.ptp([f["p"] for f in position if f["motor"] == i]) < 2e-4
+    assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))
+    assert frames[-8]["kind"] == "mit" and frames[-8]["kp"] == 0 and [f["kind"] for f in frames[-7:]] == ["disable"] * 7
+
+
+def test_deploy_refuses_a_nan_policy_output_and_halts(checkpoint, tmp_path, monkeypatch):
+    from robot import deploy
+
+    def broken(state):
+        return lambda obs, nfe, generator: np.where(np.arange(7) == 2, np.nan, reaching(state)(obs, nfe, generator))
+    monkeypatch.setattr(deploy, "policy_from_checkpoint", broken)
+    log = tmp_path / "frames.json"
+    with pytest.raises(ValueError, match=r"target at step 0 was refused: refused a non-finite command"):
+        deploy.main(["--ckpt", checkpoint, "--threads", "1", "--sim-log", str(log), *SIM])
+    frames = json.loads(log.read_text())
+    assert all(np.isfinite([f.get("p", 0), f.get("v", 0), f.get("tau", 0)]).all() for f in frames)
+    assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))
+    assert [f["kind"] for f in frames[-7:]] == ["disable"] * 7
