@@ -449,9 +449,9 @@ def test_record_train_deploy_end_to_end_on_the_simulated_arm(tmp_path):
     assert (moved[:6] > 1e-3).all()  # the leader's hand moved every joint, and the follower followed
     # the follower lags its leader by the tracking error only
     assert np.abs(episodes[1]["state"][5:] - episodes[1]["action"][4:-1]).max() < 0.3
-    run("train.py", "--task", "yam", "--yam-data", str(data), "--yam-obs", "state", "--yam-holdout", "1",
-        "--max-steps", "40", *TINY, "--out", str(tmp_path / "run"))
-    ckpt = str(tmp_path / "run" / "ckpt.pt")
+    import train  # in this process: train.py's own tests run it as a subprocess already
+    ckpt = str(train.main(["--task", "yam", "--yam-data", str(data), "--yam-obs", "state", "--yam-holdout", "1",
+                           "--max-steps", "40", *TINY, "--out", str(tmp_path / "run")]))
     out = run("-m", "robot.deploy", "--ckpt", ckpt, "--steps", "12", "--threads", "1", "--sim-log",
               str(tmp_path / "frames.json"), *SIM).stdout
     assert "12 steps in" in out and "12 targets sent" in out
