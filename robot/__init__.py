@@ -2,6 +2,7 @@
 
     damiao.py   the Damiao motors' CAN frames, both ways
     yam.py      the arm's driver: enable, state, MIT-mode commands at a steady rate, the gripper, the safety layer
+    gravity.py  the gravity feed-forward from a MuJoCo model of the arm (optional: pip install mujoco)
     sim.py      simulated motors on python-can's virtual bus, with joint dynamics and fault injection
     cameras.py  RealSense D405, Orbbec Femto Mega, UVC (OpenCV) and fake cameras, each on a capture thread
     record.py   demonstrations from a leader arm or hand guiding, one atomic file per episode

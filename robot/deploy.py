@@ -21,7 +21,8 @@ import torch
 
 import cli
 from policy import load_checkpoint, policy_from_checkpoint
-from robot.yam import ArmConfig, ArmHalted, MujocoGravity, UnsafeCommand, YAM
+from robot.gravity import MujocoGravity
+from robot.yam import ArmConfig, ArmHalted, UnsafeCommand, YAM
 
 
 @dataclasses.dataclass

@@ -29,7 +29,8 @@ from tqdm import tqdm
 
 import cli
 from atomic import write_atomically
-from robot.yam import NAMES, ArmConfig, MujocoGravity, YAM
+from robot.gravity import MujocoGravity
+from robot.yam import NAMES, ArmConfig, ArmHalted, YAM
 
 FORMAT = "rmfp-yam-v1"
 CAMERAS = ("front", "wrist")
@@ -179,7 +180,7 @@ def main(argv=None):
                           "cameras": list(CAMERAS), "state": list(NAMES), "action": list(NAMES),
                           "source": args.source})
     arm, leader, cameras, sims = open_setup(args)
-    saved = []
+    saved, index = [], next_index(args.out)
     try:
         for _ in range(args.episodes):
             index = next_index(args.out)
@@ -194,6 +195,9 @@ def main(argv=None):
             saved.append(save_episode(args.out, index, steps))
     except KeyboardInterrupt:
         print("stopped; the episode in progress was not saved", file=sys.stderr)
+    except ArmHalted as error:
+        raise ValueError(f"the arm halted during episode {index}: {error}; the {len(saved)} episodes before it "
+                         "are saved") from None
     finally:
         for device in [arm, leader, *cameras.values(), *sims]:
             if device is None:

@@ -9,10 +9,12 @@ so that the driver, the recorder and the deployment run end to end without hardw
 Each motor answers every frame it receives on motor ID + 0x10 and applies, while enabled, the MIT law
 tau = kp (p_des - p) + kd (v_des - v) + tau_ff, clamped to its T_MAX. Joint dynamics, per motor and independent:
 J dv/dt = tau + tau_hand - g(q) - b v, integrated by semi-implicit Euler in steps of at most 0.5 ms up to the
-wall-clock time of each event, with hard stops 0.1 rad past the joint limits; g is an optional gravity
-function (the torque needed to hold the arm, as MuJoCo's qfrc_bias), tau_hand = K (q_hand(t) - q) - D v an
-optional scripted hand (`guide`), K = 5 Nm/rad, D = 0.5 Nm s/rad, that moves the arm as a person would. A motor that receives no command for
-`command_timeout` (0.4 s, as the real motors' default) reports lost communication (0xD) and only damps.
+time of each event, with hard stops 0.1 rad past the joint limits; g is an optional gravity function (the
+torque that holds the arm, as MuJoCo's qfrc_bias), tau_hand = K (q_hand(t) - q) - D v an optional scripted
+hand (`guide`; K = 5 Nm/rad, D = 0.5 Nm s/rad) that moves the arm as a person would. A motor that receives
+no command for `command_timeout` (0.4 s, as the real motors' default) reports lost communication (0xD) and
+only damps. The clock is time.monotonic, or any function given as `clock` (the tests' lock-step clock), and
+the replies carry its time as their timestamps.
 
 Faults (`inject(kind, motor, ...)`), each from its onset until `clear()`:
     drop       the motor's replies are lost (it still obeys commands)

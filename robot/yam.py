@@ -24,8 +24,8 @@ Safety, inside the driver where no caller can step around it:
 The motors themselves fall into damping when no command arrives for their timeout (commonly 400 ms),
 which covers a host that stops altogether.
 
-Exports: JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES, NAMES, ArmConfig, ArmState, UnsafeCommand, ArmHalted, YAM,
-MujocoGravity.
+Exports: JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES, NAMES, ArmConfig, ArmState, UnsafeCommand, ArmHalted, YAM.
+The gravity feed-forward from a MuJoCo model is robot/gravity.py's MujocoGravity.
 """
 import dataclasses
 import math
@@ -389,29 +389,3 @@ class YAM:
     def _gripper_opening(self, position):
         c = self.config
         return float(np.clip((position - c.gripper_closed) / (c.gripper_open - c.gripper_closed), 0.0, 1.0))
-
-
-class MujocoGravity:
-    """Gravity torques of a MuJoCo model of the arm: g(q) (6,) at rest, qfrc_bias with zero velocity.
-    `joints` names the model's six arm joints (default: its first six hinge joints). Needs `pip install mujoco`."""
-
-    def __init__(self, path, joints=None):
-        try:
-            import mujoco
-        except ImportError:
-            raise ImportError("gravity compensation needs MuJoCo: pip install mujoco") from None
-        self.mujoco = mujoco
-        self.model = mujoco.MjModel.from_xml_path(str(path))
-        self.data = mujoco.MjData(self.model)
-        hinges = [j for j in range(self.model.njnt) if self.model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
-        ids = hinges[:6] if joints is None else [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in joints]
-        if len(ids) != 6 or min(ids) < 0:
-            raise ValueError(f"{path}: need six arm joints, found {len(ids)} ({joints or 'hinge joints'})")
-        self.qpos = self.model.jnt_qposadr[ids]
-        self.dof = self.model.jnt_dofadr[ids]
-
-    def __call__(self, q):
-        self.data.qpos[self.qpos] = q
-        self.data.qvel[:] = 0.0
-        self.mujoco.mj_forward(self.model, self.data)
-        return self.data.qfrc_bias[self.dof].copy()

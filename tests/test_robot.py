@@ -312,7 +312,7 @@ def test_gravity_feed_forward_holds_a_limp_arm(lockstep):
 
 def test_mujoco_gravity_of_a_pendulum(tmp_path):
     pytest.importorskip("mujoco", reason="MuJoCo is an optional install (pip install mujoco) that CI does not make")
-    from robot.yam import MujocoGravity
+    from robot.gravity import MujocoGravity
     links = "".join(f'<body pos="0 0 0.1"><joint name="j{k}" type="hinge" axis="0 1 0"/>'
                     '<geom type="sphere" size="0.01" mass="1e-6"/>' for k in range(2, 7))
     xml = (f'<mujoco><option gravity="0 0 -9.81"/><worldbody><body><joint name="j1" type="hinge" axis="0 1 0"/>'
