@@ -8,6 +8,7 @@ threaded tests check the same code under real threads, with deadlines loose enou
 import itertools
 import json
 import pathlib
+import re
 import subprocess
 import sys
 import time
@@ -191,6 +192,29 @@ def test_enable_command_state_loop_with_threads():
         assert_no_unsafe_frame(sim.frames(), config, arm.limits)
 
 
+def test_a_fault_halts_the_threaded_loop_damping_then_disabling():
+    config = ArmConfig(rate_hz=100, reply_timeout=0.5, damping_seconds=0.1)
+    with SimArm(f"threads-{next(_names)}") as sim:
+        arm = YAM(bus=sim.host_bus(), config=config, close_bus=True)
+        arm.enable()
+        arm.command([0.3, 0.6, 0.6, 0.1, -0.1, 0.2], 1.0)
+        time.sleep(0.2)
+        onset = sim.inject("error", 2, code=0xE)
+        arm._thread.join(timeout=3)
+        assert not arm._thread.is_alive() and "j3 (0x03) reported error 0xe (overload)" in arm.fault
+        with pytest.raises(ArmHalted, match="overload"):
+            arm.command([0.3, 0.6, 0.6, 0.1, -0.1, 0.2], 1.0)
+        arm.close()
+        deadline = time.monotonic() + 2
+        while time.monotonic() < deadline and [f["kind"] for f in sim.frames()[-7:]] != ["disable"] * 7:
+            time.sleep(0.01)
+        frames = sim.frames()
+        assert assert_no_unsafe_frame(frames, config, arm.limits) == set(range(7))
+        assert [f["kind"] for f in frames[-7:]] == ["disable"] * 7
+        damping = [f for f in frames if f["t"] > onset and f["kind"] == "mit" and f["kp"] == 0]
+        assert damping[-1]["t"] - damping[0]["t"] == pytest.approx(0.1, abs=0.05)
+
+
 # ----- faults: kind, motor, options, what the error says
 FAULTS = [
     ("drop", 3, {}, r"no reply from j4 \(0x04\) for \d+ ms"),
@@ -212,7 +236,7 @@ def test_every_fault_halts_within_50_ms_with_no_unsafe_frame(lockstep, kind, mot
     onset = rig.sim.inject(kind, motor, **options)
     rig.run(0.4)
     arm, frames = rig.arm, rig.sim.frames()
-    assert arm.halt_reason is not None and __import__("re").search(message, arm.halt_reason), arm.halt_reason
+    assert arm.halt_reason is not None and re.search(message, arm.halt_reason), arm.halt_reason
     assert arm.halted_at - onset <= 0.050
     after = [f for f in frames if f["t"] > onset]
     first_halt = next(f for f in after if f["kind"] == "disable" or (f["kind"] == "mit" and f["kp"] == 0))
