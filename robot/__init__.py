@@ -8,5 +8,6 @@
     record.py   demonstrations from a leader arm or hand guiding, one atomic file per episode
     deploy.py   a trained checkpoint on the arm in closed loop: python -m robot.deploy --ckpt PATH --can can0
 
-Needs the `robot` extra (python-can): pip install -e ".[robot]". robot/ knows nothing of training.
+Needs the `robot` extra (python-can): pip install -e ".[robot]". robot/ knows nothing of training; deploy.py,
+its top, reads a checkpoint through policy.py as eval.py does.
 """

@@ -12,7 +12,9 @@ Classic CAN, 11-bit IDs, 1 Mbit/s. A motor listens on its ID (0x01-0x07 in the a
 
 Quantisation: x -> round((clamp(x, lo, hi) - lo) (2^bits - 1) / (hi - lo)), to the nearest level (Damiao's
 reference C code truncates instead; the motor decodes both the same way, and rounding halves the error),
-so a value comes back within half a step (hi - lo) / (2^bits - 1) / 2 of itself.
+so a value comes back within half a step (hi - lo) / (2^bits - 1) / 2 of itself. A symmetric range has an odd
+number of steps, so 0 itself is not a level: it goes out as the level just above (v = 0 is read as +0.0024 rad/s
+on a DM4340, tau = 0 as +0.0068 Nm).
 
 Exports: MOTORS, ERRORS, Reply, quantise, dequantise, step_of, encode_mit, decode_mit, special, decode_special,
 encode_reply, decode_reply, ENABLE, DISABLE, SET_ZERO, CLEAR_ERROR, REPLY_OFFSET.
