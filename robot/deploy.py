@@ -56,7 +56,7 @@ class Args:
     wrist_index: int = 1
     """OpenCV index of the wrist camera when it is uvc"""
     image_size: tuple[int, ...] = ()
-    """height and width of the policy's frames (default: the recording's, from meta.json of the training data)"""
+    """height and width of the policy's frames (default: those the checkpoint's encoder was trained on)"""
     seed: int = 0
     """seed of the prior samples"""
     threads: int = 0
@@ -68,15 +68,14 @@ class Args:
     """with --sim: write every frame the simulated motors received to this JSON file at the end"""
 
 
-def image_size(args, config):
+def image_sizes(args, checkpoint):
+    """{camera: (H, W)} the policy's encoder takes (from the checkpoint, or --image-size for all); {} for state."""
+    cameras = checkpoint["net"].get("cameras") or {}
     if args.image_size:
         if len(args.image_size) != 2:
             raise ValueError(f"--image-size takes a height and a width, got {args.image_size}")
-        return tuple(args.image_size)
-    meta = pathlib.Path(config.get("yam_data", "")) / "meta.json"
-    if not meta.is_file():
-        raise FileNotFoundError(f"the training data's {meta} is not here to give the frame size; pass --image-size H W")
-    return tuple(json.loads(meta.read_text())["image_size"])
+        return {name: tuple(args.image_size) for name in cameras}
+    return {name: tuple(size) for name, size in cameras.items()}
 
 
 def open_setup(args, cameras_needed):
@@ -107,11 +106,14 @@ def main(argv=None):
         raise ValueError(f"{args.ckpt} was trained on --task {config.get('task')}, not yam")
     policy = policy_from_checkpoint(checkpoint)
     obs_horizon, action_horizon = checkpoint["horizons"]["observation"], checkpoint["horizons"]["action"]
-    with_cameras = config.get("yam_obs", "cameras") == "cameras"
-    size = image_size(args, config) if with_cameras else None
+    sizes = image_sizes(args, checkpoint)
+    with_cameras = bool(sizes)
     generator = torch.Generator().manual_seed(args.seed)
 
     arm, cameras, sim = open_setup(args, with_cameras)
+    unknown = set(sizes) - set(cameras)
+    if unknown:
+        raise ValueError(f"the policy sees cameras {sorted(sizes)}, the arm has {sorted(cameras)}")
     history = collections.deque(maxlen=obs_horizon)
     sent, refused, chunk, step = 0, None, None, 0
     try:
@@ -122,7 +124,7 @@ def main(argv=None):
         while not args.steps or step < args.steps:
             frame = {"state": arm.state().proprioception()}
             for name, camera in cameras.items():
-                frame[name] = camera.latest(size=size, max_age=0.5)[1]
+                frame[name] = camera.latest(size=sizes[name], max_age=0.5)[1]
             history.append(frame)
             while len(history) < obs_horizon:  # the first observation repeated, as the training windows pad
                 history.appendleft(frame)

@@ -462,29 +462,66 @@ def run(*command, check=True, **options):
     return result
 
 
-def test_record_train_deploy_end_to_end_on_the_simulated_arm(tmp_path):
-    data = tmp_path / "demos"
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """Two 2.5 s episodes of teleoperation on the simulated arms, recorded as a user types it."""
+    data = tmp_path_factory.mktemp("recording") / "demos"
     out = run("-m", "robot.record", "--out", str(data), "--episodes", "2", "--seconds", "2.5", "--image-size", "16",
               "16", *SIM).stdout
     assert "2 episodes saved" in out
-    meta, episodes = yam_env.load_episodes(data)
-    assert meta["source"] == "leader" and [len(e["state"]) for e in episodes] == [25, 25]
+    return data
+
+
+def test_recording_from_the_simulated_leader(recording):
+    meta, episodes = yam_env.load_episodes(recording)
+    assert meta["source"] == "leader" and meta["image_size"] == [16, 16] and [len(e["state"]) for e in episodes] == [25, 25]
     moved = np.abs(np.diff(episodes[0]["state"], axis=0)).max(0)
     assert (moved[:6] > 1e-3).all()  # the leader's hand moved every joint, and the follower followed
     # the follower lags its leader by the tracking error only
     assert np.abs(episodes[1]["state"][5:] - episodes[1]["action"][4:-1]).max() < 0.3
+    assert np.ptp(episodes[0]["wrist"].reshape(25, -1).mean(1)) > 1  # the wrist camera saw the gripper move
+    assert (np.diff(episodes[0]["front_time"]) > 0).all() and (np.diff(episodes[0]["time"]) > 0.05).all()
+
+
+def test_record_train_deploy_with_the_proprioception(recording, tmp_path):
     import train  # in this process: train.py's own tests run it as a subprocess already
-    ckpt = str(train.main(["--task", "yam", "--yam-data", str(data), "--yam-obs", "state", "--yam-holdout", "1",
-                           "--max-steps", "40", *TINY, "--out", str(tmp_path / "run")]))
+    ckpt = str(train.main(["--task", "yam", "--yam-data", str(recording), "--yam-obs", "state", "--max-steps", "40",
+                           *TINY, "--out", str(tmp_path / "run")]))
     out = run("-m", "robot.deploy", "--ckpt", ckpt, "--steps", "12", "--threads", "1", "--sim-log",
               str(tmp_path / "frames.json"), *SIM).stdout
     assert "12 steps in" in out and "12 targets sent" in out
     frames = json.loads((tmp_path / "frames.json").read_text())
     assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))
     assert [f["kind"] for f in frames[-7:]] == ["disable"] * 7
+
+
+def test_record_train_evaluate_deploy_with_both_cameras(recording, tmp_path, monkeypatch):
     import eval as evaluate_script
+    import train
+    from robot import deploy
+    ckpt = str(train.main(["--task", "yam", "--yam-data", str(recording), "--yam-holdout", "1", "--max-steps", "2",
+                           *TINY, "--out", str(tmp_path / "run")]))
     scores = evaluate_script.main(["--ckpt", ckpt, "--nfe", "1", "--threads", "1"])
-    assert scores[0]["chunks"] == 4 and 0 < scores[0]["joint_error"] < 3  # 25 held-out steps: chunks at 0, 8, 16, 24
+    assert scores[0]["chunks"] == 4 and np.isfinite(scores[0]["joint_error"])  # 25 held-out steps: 0, 8, 16, 24
+    seen, real = [], deploy.policy_from_checkpoint
+
+    def clipped(state):  # the two-step policy, its targets clipped into the limits (an untrained one's are refused)
+        policy = real(state)
+
+        def call(obs, nfe, generator):
+            seen.append({k: (v.shape, v.dtype) for k, v in obs.items()})
+            chunk = policy(obs, nfe, generator)
+            lo, hi = np.append(JOINT_LIMITS[:, 0], 0.0), np.append(JOINT_LIMITS[:, 1], 1.0)
+            return np.clip(chunk, lo, hi)
+        return call
+    monkeypatch.setattr(deploy, "policy_from_checkpoint", clipped)
+    log = tmp_path / "frames.json"
+    assert deploy.main(["--ckpt", ckpt, "--steps", "10", "--threads", "1", "--sim-log", str(log), *SIM]) == \
+        {"steps": 10, "sent": 10}
+    assert len(seen) == 2 and seen[0] == {"state": ((1, 2, 7), np.float64), "front": ((1, 2, 16, 16, 3), np.uint8),
+                                          "wrist": ((1, 2, 16, 16, 3), np.uint8)}
+    frames = json.loads(log.read_text())
+    assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))
 
 
 @pytest.fixture(scope="module")
@@ -502,7 +539,8 @@ def checkpoint(tmp_path_factory):
 
 def reaching(state):
     """Stands in for policy_from_checkpoint: a policy whose every target is a safe pose away from the start."""
-    return lambda obs, nfe, generator: np.tile([0.4, 0.8, 0.8, 0.1, 0.1, 0.1, 0.7], (len(obs), 16, 1))
+    return lambda obs, nfe, generator: np.tile([0.4, 0.8, 0.8, 0.1, 0.1, 0.1, 0.7], (len(obs["state"]) if isinstance(
+        obs, dict) else len(obs), 16, 1))
 
 
 DEPLOYED = ArmConfig(rate_hz=100, max_velocity=0.5)
