@@ -113,7 +113,12 @@ class YAM:
             damiao._ranges(kind)
         if bus is None:
             import can
-            bus = can.Bus(channel=channel, interface="socketcan", bitrate=1_000_000)
+            try:
+                bus = can.Bus(channel=channel, interface="socketcan", bitrate=1_000_000)
+            except (OSError, can.CanError) as error:
+                raise ValueError(f"cannot open the CAN interface {channel!r} ({error}); bring it up with "
+                                 f"sudo ip link set {channel} type can bitrate 1000000 && "
+                                 f"sudo ip link set {channel} up") from None
             self._owns_bus = True
         else:
             self._owns_bus = close_bus
