@@ -69,6 +69,19 @@ def test_killed_and_resumed_run_equals_uninterrupted_run(tmp_path):
     assert result.returncode and "lr" in result.stderr
 
 
+def test_resume_accepts_a_checkpoint_older_than_an_option_only_at_its_default(tmp_path):
+    args = [*TINY, "--method", "rfmp", "--epochs", "1", "--checkpoint-every", "2"]
+    run("train.py", *args, "--max-steps", "2", "--out", str(tmp_path))
+    state = policy.load_checkpoint(tmp_path / "ckpt.pt")
+    del state["config"]["pusht_obs"]  # as written before that option existed
+    policy.save_checkpoint(tmp_path / "ckpt.pt", {k: v for k, v in state.items() if k != "format"})
+    run("train.py", *args, "--max-steps", "4", "--out", str(tmp_path), "--resume")
+    assert policy.load_checkpoint(tmp_path / "ckpt.pt")["step"] == 4
+    result = run("train.py", *args, "--pusht-obs", "image", "--max-steps", "6", "--out", str(tmp_path), "--resume",
+                 check=False)
+    assert result.returncode and "pusht_obs" in result.stderr
+
+
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     path = tmp_path / "ckpt.pt"
     policy.save_checkpoint(path, {"step": 1})
