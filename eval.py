@@ -3,7 +3,8 @@
 Rebuilds the policy from the checkpoint alone (the newest runs/*/ckpt.pt by default), rolls it out on
 its task with each NFE budget, prints the scores in the layout of the paper's table for the task,
 writes them as JSON and saves a picture of the rollouts (for LASA the paper's Fig. 1; for Push-T
-frames of the first episode at each NFE, and a GIF of it at the last NFE beside the picture).
+frames of the first episode at each NFE, and a GIF of it at the last NFE beside the picture; none for
+Franka Kitchen).
 """
 import dataclasses
 import json
@@ -37,7 +38,7 @@ class Args:
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
     episodes: int = 0
-    """evaluation episodes on pusht (0: the protocol's 50)"""
+    """evaluation episodes on pusht and kitchen (0: the protocol's 50)"""
 
 
 def newest_checkpoint():
@@ -99,7 +100,9 @@ def main(argv=None):
         task.save_figure(results, figure_path, name)
     elif hasattr(task, "draw"):
         save_figure(task, results, figure_path, name)
-    print(f"scores: {json_path}; picture: {figure_path}")
+    else:  # Franka Kitchen: no picture
+        figure_path = None
+    print(f"scores: {json_path}" + (f"; picture: {figure_path}" if figure_path else ""))
     return plain
 
 

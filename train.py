@@ -1,5 +1,5 @@
-"""Train a policy on a benchmark: python train.py --task lasa|pusht [--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp]
-[--shape WShape] [--pusht-data FILE] [--epochs N] [--seed S] [--out DIR] [--resume];
+"""Train a policy on a benchmark: python train.py --task lasa|pusht|kitchen [--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp]
+[--shape WShape] [--pusht-data FILE] [--kitchen-data FILE] [--prior hemi|uni|wrapped] [--epochs N] [--seed S] [--out DIR] [--resume];
 python train.py --help lists every option.
 
 AdamW with a linear warm-up then cosine decay (Sec. III-C); an exponential moving average (EMA) of the
@@ -43,7 +43,7 @@ class NetArgs:
 @dataclasses.dataclass
 class Args:
     task: str = "lasa"
-    """benchmark to train on: lasa (spherical LASA) or pusht (spherical Push-T)"""
+    """benchmark to train on: lasa (spherical LASA), pusht (spherical Push-T) or kitchen (Franka Kitchen)"""
     method: str = "rmfp-x1"
     """rmfp-x1 (endpoint head), rmfp-v (velocity head), or a baseline: rfmp, rdp-eps, rdp-x, dp"""
     shape: str = "WShape"
@@ -53,8 +53,11 @@ class Args:
     or Diffusion Policy's pusht_cchi_v7_replay.zarr"""
     pusht_obs: str = "state"
     """Push-T observation: state (9 block keypoints and the agent position); image needs the ResNet-18 encoder"""
+    kitchen_data: str = "data/kitchen_expert.hdf5"
+    """Franka Kitchen demonstrations: our expert's hdf5 (generated on first use if it is the default and missing),
+    a minari main_data.hdf5 or a D4RL kitchen hdf5"""
     epochs: int = 0
-    """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht)"""
+    """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht, 20 on kitchen)"""
     batch_size: int = 64
     """chunks per gradient step"""
     lr: float = 3e-3

@@ -10,7 +10,7 @@
 """
 import importlib
 
-TASKS = ("lasa", "pusht")
+TASKS = ("lasa", "pusht", "kitchen")
 
 
 def load(task):

@@ -1,0 +1,237 @@
+"""envs/kitchen.py, envs/kitchen_control.py and envs/kitchen_expert.py: the site Jacobian against finite differences,
+IK tracking of a reachable pose, joint limits under arbitrary commands, quaternion pinning, the D4RL and minari
+loaders on files written here, the expert and its generator's file, the evaluation loop, train/eval and Table III."""
+import json
+import pathlib
+import subprocess
+import sys
+import types
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from envs import kitchen
+from envs.kitchen_control import REST, PoseController, quat_conjugate, quat_multiply, rotvec
+from envs.kitchen_expert import about_axis, expert_episode, generate
+
+ROOT = pathlib.Path(__file__).parent.parent
+TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1"]
+
+
+def run(script, *args):
+    result = subprocess.run([sys.executable, script, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    if result.returncode:
+        raise AssertionError(f"{script} {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
+    return result.stdout
+
+
+@pytest.fixture(scope="module")
+def env():
+    return kitchen.KitchenPoseEnv()
+
+
+def angle_between(a, b):
+    return np.linalg.norm(rotvec(quat_multiply(a, quat_conjugate(b))))
+
+
+def test_rotation_helpers_against_closed_forms():
+    axis = np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5])
+    np.testing.assert_allclose(rotvec(about_axis(axis, 0.7)), 0.7 * axis, atol=1e-12)
+    np.testing.assert_allclose(rotvec(-about_axis(axis, 0.7)), 0.7 * axis, atol=1e-12)  # -q is the same rotation
+    np.testing.assert_allclose(rotvec(about_axis(axis, 3.0)), 3.0 * axis, atol=1e-12)
+    composed = quat_multiply(about_axis([0, 0, 1], 0.3), about_axis([0, 0, 1], 0.4))
+    np.testing.assert_allclose(composed, about_axis([0, 0, 1], 0.7), atol=1e-12)
+
+
+def test_forward_kinematics_is_the_simulators_site_and_the_jacobian_its_derivative(env):
+    env.reset(seed=0)
+    c = env.controller
+    position, quat = c.forward(env.qpos)
+    np.testing.assert_allclose(position, env.site("end_effector"), atol=1e-12)
+    q = REST + np.array([0.1, 0.2, -0.1, 0.3, -0.2, 0.1, 0.2])
+    J, h = c.jacobian(q), 1e-6
+    p0, q0 = c.forward(q)
+    for j in range(7):
+        dq = np.zeros(7)
+        dq[j] = h
+        (pp, qp), (pm, qm) = c.forward(q + dq), c.forward(q - dq)
+        np.testing.assert_allclose((pp - pm) / (2 * h), J[:3, j], atol=1e-6)
+        # angular velocity: rotvec(q(q + h e_j) q(q - h e_j)^-1) / 2h, in the world frame
+        np.testing.assert_allclose(rotvec(quat_multiply(qp, quat_conjugate(qm))) / (2 * h), J[3:, j], atol=1e-6)
+
+
+def test_ik_tracks_a_reachable_pose_to_millimetres_and_degrees(env):
+    obs, _ = env.reset(seed=1)
+    target_position, target_quat = env.controller.forward(REST + np.array([0.2, 0.3, -0.2, 0.3, 0.2, -0.2, 0.3]))
+    start_position, _ = env.ee_pose()
+    assert np.linalg.norm(target_position - start_position) > 0.2  # a real move, 27 cm
+    action = kitchen.to_action(target_position, target_quat, [0.02, 0.01])
+    for _ in range(30):
+        env.step(action)
+    position, quat = env.ee_pose()
+    assert np.linalg.norm(position - target_position) < 2e-3 and np.degrees(angle_between(quat, target_quat)) < 0.5
+    np.testing.assert_allclose(env.qpos[7:9], [0.02, 0.01], atol=2e-3)
+
+
+def test_arbitrary_chunks_never_leave_the_joint_limits(env):
+    env.reset(seed=2)
+    rng = np.random.default_rng(0)
+    low, high = env.model.jnt_range[:7, 0], env.model.jnt_range[:7, 1]
+    for _ in range(4):  # chunks of poses far outside the workspace, random orientations and fingers
+        chunk = np.concatenate([rng.normal(0, 4, (kitchen.Ta, 3)), rng.normal(size=(kitchen.Ta, 4)),
+                                rng.uniform(-3, 3, (kitchen.Ta, 2))], -1)
+        for action in chunk:
+            env.step(action)
+            q = env.qpos
+            assert np.all(q[:7] >= low - 1e-3) and np.all(q[:7] <= high + 1e-3)
+            assert np.all(q[7:9] >= -1e-3) and np.all(q[7:9] <= 0.04 + 1e-3)
+
+
+def test_quaternions_of_either_sign_pin_to_the_same_points_on_the_hemisphere_of_their_mean():
+    rng = np.random.default_rng(0)
+    base = about_axis([0, 0, 1], 1.0)
+    q = np.stack([quat_multiply(base, about_axis(a / np.linalg.norm(a), 0.3 * rng.uniform())) for a in rng.normal(size=(50, 3))])
+    signs = rng.choice([-1.0, 1.0], (50, 1))
+    pinned, mean = kitchen.pin_quaternions(q)
+    pinned_flipped, mean_flipped = kitchen.pin_quaternions(signs * q)
+    np.testing.assert_allclose(pinned, pinned_flipped, atol=1e-12)
+    np.testing.assert_allclose(mean, mean_flipped, atol=1e-12)
+    assert np.all(pinned @ mean > 0) and angle_between(mean, base) < 0.1
+    np.testing.assert_allclose(np.abs(np.sum(pinned * q, -1)), 1.0, atol=1e-12)  # the same rotations
+    np.testing.assert_allclose(kitchen.pin_quaternions(-q[:1])[0], kitchen.pin_quaternions(q[:1])[0])
+
+
+def test_action_coordinates_round_trip():
+    rng = np.random.default_rng(0)
+    p, q, f = rng.normal(size=(5, 3)), rng.normal(size=(5, 4)), rng.uniform(0, 0.04, (5, 2))
+    p2, q2, f2 = kitchen.from_action(kitchen.to_action(p, q, f))
+    np.testing.assert_allclose(p2, p), np.testing.assert_allclose(f2, f)
+    np.testing.assert_allclose(q2, q / np.linalg.norm(q, axis=1, keepdims=True))
+    np.testing.assert_allclose(kitchen.to_action(kitchen.WORKSPACE_CENTRE, [1, 0, 0, 0], [0.0, 0.04]),
+                               [0, 0, 0, 1, 0, 0, 0, -1, 1])
+
+
+def joint_rollout(env, seed, steps):
+    """Observations (steps + 1, 59) and joint-velocity actions (steps, 9) of random motions of the robot."""
+    env.reset(seed=seed)
+    actions = np.random.default_rng(seed).uniform(-0.3, 0.3, (steps, 9))
+    obs = [env.raw.copy()]
+    for a in actions:
+        obs.append(env.env.step(a)[0]["observation"].copy())  # the native environment, in joint space
+    return np.array(obs), actions
+
+
+def pose_of(controller, joints):
+    position, quat = controller.forward(joints)
+    return position, quat
+
+
+def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, env):
+    c = env.controller
+    rollouts = [joint_rollout(env, seed, 5) for seed in (0, 1)]
+    with h5py.File(tmp_path / "main_data.hdf5", "w") as h5:
+        for e, (obs, actions) in enumerate(rollouts):
+            h5.create_dataset(f"episode_{e}/observations/observation", data=obs)
+            for key, value in (("actions", actions), ("rewards", np.zeros(5)), ("terminations", np.zeros(5, bool)),
+                               ("truncations", np.arange(5) == 4)):
+                h5.create_dataset(f"episode_{e}/{key}", data=value)
+    episodes = kitchen.load_demonstrations(tmp_path / "main_data.hdf5")
+    assert len(episodes) == 2 and episodes[0][0].shape == (5, 30) and episodes[0][1].shape == (5, 9)
+    obs0 = rollouts[0][0]
+    np.testing.assert_allclose(episodes[0][0][3], np.concatenate([obs0[3, :9], obs0[3, 18:39]]))
+    position, quat, fingers = kitchen.from_action(episodes[0][1][2])  # step 2 commands the pose of step 3's joints
+    p3, q3 = pose_of(c, obs0[3, :9])
+    np.testing.assert_allclose(position, p3, atol=1e-12), np.testing.assert_allclose(fingers, obs0[3, 7:9], atol=1e-12)
+    assert angle_between(quat, q3) < 1e-9
+
+    # D4RL: the same two episodes flat, (N, 60) = joints, objects, goal; terminals and timeouts end them
+    flat = np.concatenate([np.concatenate([o[:-1, :9], o[:-1, 18:39], np.zeros((5, 30))], 1) for o, _ in rollouts])
+    with h5py.File(tmp_path / "kitchen_d4rl.hdf5", "w") as h5:
+        h5["observations"], h5["actions"] = flat, np.concatenate([a for _, a in rollouts])
+        h5["terminals"], h5["timeouts"] = np.zeros(10, bool), np.arange(10) == 4
+    d4rl = kitchen.load_demonstrations(tmp_path / "kitchen_d4rl.hdf5")
+    assert [len(o) for o, _ in d4rl] == [5, 5]
+    np.testing.assert_allclose(d4rl[1][0], episodes[1][0])
+    np.testing.assert_allclose(d4rl[1][1][:4], episodes[1][1][:4], atol=1e-12)  # the last step keeps its own pose
+    obs, actions, ends = kitchen.episodes_to_arrays(d4rl)
+    assert obs.shape == (10, 30) and list(ends) == [5, 10]
+    _, mean = kitchen.pin_quaternions(actions[:, 3:7])
+    assert np.all(actions[:, 3:7] @ mean > 0)
+
+    with h5py.File(tmp_path / "broken.hdf5", "w") as h5:
+        h5["observations"] = flat
+    with pytest.raises(ValueError, match="broken.hdf5 has no 'actions'"):
+        kitchen.load_demonstrations(tmp_path / "broken.hdf5")
+    with pytest.raises(FileNotFoundError, match="python envs/kitchen_expert.py --out"):
+        kitchen.load_demonstrations(tmp_path / "missing.hdf5")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("kitchen") / "demos.hdf5"
+    counts = generate(path, episodes=1, seed=0, progress=False)
+    return path, counts
+
+
+def test_expert_completes_four_subtasks_and_its_file_round_trips_and_replays(demos, env, monkeypatch):
+    path, counts = demos
+    assert counts.tolist() == [4] and [p.name for p in path.parent.iterdir()] == ["demos.hdf5"]
+    with h5py.File(path, "r") as h5:
+        obs, actions = h5["episode_0/observations/observation"][()], h5["episode_0/actions"][()]
+        assert len(h5["episode_0"].attrs["completed"]) == 4
+    (loaded_obs, loaded_actions), = kitchen.load_demonstrations(path)
+    np.testing.assert_allclose(loaded_obs, kitchen.state_observation(obs[:-1])), np.testing.assert_array_equal(loaded_actions, actions)
+    # the recorded poses, replayed from the same seed, reproduce every recorded observation
+    env.reset(seed=0)
+    for k, action in enumerate(actions):
+        env.step(action)
+        np.testing.assert_allclose(env.raw, obs[k + 1], atol=1e-9)
+    assert len(env.completed) == 4
+    # a crash while writing leaves the old file whole and no temporary file behind
+    monkeypatch.setattr(h5py.File, "create_group", lambda *a, **k: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        generate(path, episodes=1, seed=3, progress=False)
+    assert [p.name for p in path.parent.iterdir()] == ["demos.hdf5"] and len(kitchen.load_demonstrations(path)) == 1
+
+
+def test_expert_styles_change_the_subtask_order():
+    orders = {tuple(expert_episode(0, style_seed=s, max_steps=1)[4]) for s in range(8)}
+    assert len(orders) > 1
+
+
+def test_evaluate_runs_the_episodes_in_lock_step():
+    shapes, c = [], PoseController(kitchen.KitchenPoseEnv().model)
+
+    def hold(obs):  # command the pose the arm is in: nothing is done, so no subtask is completed
+        shapes.append(obs.shape)
+        poses = [c.forward(o[-1, :9]) for o in obs]
+        action = kitchen.to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]), obs[:, -1, 7:9])
+        return np.repeat(action[:, None], kitchen.Tp, 1)
+
+    scores = kitchen.evaluate(hold, types.SimpleNamespace(episodes=2))
+    assert scores["per_episode"] == [0, 0] and scores["success"] == 0.0 and scores["subtasks"] == 0.0
+    assert shapes[0] == (2, 2, 30) and len(shapes) == 280 // 8
+
+
+def test_train_then_eval_on_kitchen(tmp_path, demos):
+    run("train.py", "--task", "kitchen", "--method", "rmfp-x1", "--prior", "uni", "--kitchen-data", str(demos[0]),
+        "--max-steps", "3", *TINY, "--out", str(tmp_path))
+    checkpoint = torch.load(tmp_path / "ckpt.pt", weights_only=True)
+    assert checkpoint["manifold"] == "Product(Euclidean(3), Sphere(3), Euclidean(2))" and checkpoint["prior"]["sphere"] == "uni"
+    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "1", "--threads", "1")
+    assert "(kitchen, step 3)" in out and "RMF-x1" in out and "NFE 1" in out
+    results = json.loads((tmp_path / "eval.json").read_text())["results"]
+    assert len(results) == 1 and len(results[0]["per_episode"]) == 1
+    assert results[0]["success"] == 100.0 * (results[0]["per_episode"][0] >= 4)
+
+
+def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos):
+    out = run("benchmarks/kitchen_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
+              "--data", str(demos[0]), "--epochs", "1", "--episodes", "1", "--expert-episodes", "0", "--nfe", "1",
+              "--", *TINY, "--max-steps", "2")
+    assert "Table III" in out and "RFM-hemi" in out and "(20.6)" in out and "Expert" in out
+    table = json.loads((tmp_path / "table" / "table.json").read_text())
+    assert set(table["table"]) == {"rfmp-hemi"} and len(table["table"]["rfmp-hemi"]) == 1
+    assert table["steps"] == {"rfmp-hemi": 2}
