@@ -1,5 +1,6 @@
-"""Train a policy on a benchmark: python train.py --task lasa|pusht|kitchen [--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp]
-[--shape WShape] [--pusht-data FILE] [--kitchen-data FILE] [--prior hemi|uni|wrapped] [--epochs N] [--seed S] [--out DIR] [--resume];
+"""Train a policy on a benchmark: python train.py --task lasa|pusht|kitchen
+[--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp] [--shape WShape] [--pusht-data FILE] [--kitchen-data FILE]
+[--prior hemi|uni|wrapped] [--epochs N] [--seed S] [--out DIR] [--resume];
 python train.py --help lists every option.
 
 AdamW with a linear warm-up then cosine decay (Sec. III-C); an exponential moving average (EMA) of the

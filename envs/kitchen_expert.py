@@ -112,7 +112,8 @@ class Expert:
         if task == "slide cabinet":
             handle = env.site("slide_site") + [0.0, 0.0, -0.09] + self.jitter()
             pulled = handle + [0.2, 0.0, 0.0]
-            return [(handle + back, FORWARD, OPEN, SETTLE), (handle, FORWARD, OPEN, APPROACH), (handle, FORWARD, CLOSED, 4),
+            return [(handle + back, FORWARD, OPEN, SETTLE), (handle, FORWARD, OPEN, APPROACH),
+                    (handle, FORWARD, CLOSED, 4),
                     (pulled, FORWARD, CLOSED, 0), (pulled, FORWARD, OPEN, 3), (pulled + back, FORWARD, OPEN, 0)]
         if task == "light switch":
             lever = env.site("light_site") + self.jitter()
@@ -126,7 +127,8 @@ class Expert:
             turn = self.arc(knob, [0, 1, 0], knob, FORWARD, 1.1, 12, CLOSED)
             end_quat = turn[-1][1]
             return [(knob + back, FORWARD, OPEN, SETTLE), (knob, FORWARD, OPEN, APPROACH), (knob, FORWARD, CLOSED, 4),
-                    *[(knob, q, f, n) for _, q, f, n in turn], (knob, end_quat, OPEN, 3), (knob + back, end_quat, OPEN, 0)]
+                    *[(knob, q, f, n) for _, q, f, n in turn], (knob, end_quat, OPEN, 3),
+                    (knob + back, end_quat, OPEN, 0)]
         raise ValueError(f"the expert has no plan for {task!r}")
 
     def act(self, env):

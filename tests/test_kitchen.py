@@ -92,7 +92,8 @@ def test_arbitrary_chunks_never_leave_the_joint_limits(env):
 def test_quaternions_of_either_sign_pin_to_the_same_points_on_the_hemisphere_of_their_mean():
     rng = np.random.default_rng(0)
     base = about_axis([0, 0, 1], 1.0)
-    q = np.stack([quat_multiply(base, about_axis(a / np.linalg.norm(a), 0.3 * rng.uniform())) for a in rng.normal(size=(50, 3))])
+    axes = rng.normal(size=(50, 3))
+    q = np.stack([quat_multiply(base, about_axis(a / np.linalg.norm(a), 0.3 * rng.uniform())) for a in axes])
     signs = rng.choice([-1.0, 1.0], (50, 1))
     pinned, mean = kitchen.pin_quaternions(q)
     pinned_flipped, mean_flipped = kitchen.pin_quaternions(signs * q)
@@ -182,7 +183,8 @@ def test_expert_completes_four_subtasks_and_its_file_round_trips_and_replays(dem
         obs, actions = h5["episode_0/observations/observation"][()], h5["episode_0/actions"][()]
         assert len(h5["episode_0"].attrs["completed"]) == 4
     (loaded_obs, loaded_actions), = kitchen.load_demonstrations(path)
-    np.testing.assert_allclose(loaded_obs, kitchen.state_observation(obs[:-1])), np.testing.assert_array_equal(loaded_actions, actions)
+    np.testing.assert_allclose(loaded_obs, kitchen.state_observation(obs[:-1]))
+    np.testing.assert_array_equal(loaded_actions, actions)
     # the recorded poses, replayed from the same seed, reproduce every recorded observation
     env.reset(seed=0)
     for k, action in enumerate(actions):
@@ -219,7 +221,8 @@ def test_train_then_eval_on_kitchen(tmp_path, demos):
     run("train.py", "--task", "kitchen", "--method", "rmfp-x1", "--prior", "uni", "--kitchen-data", str(demos[0]),
         "--max-steps", "3", *TINY, "--out", str(tmp_path))
     checkpoint = torch.load(tmp_path / "ckpt.pt", weights_only=True)
-    assert checkpoint["manifold"] == "Product(Euclidean(3), Sphere(3), Euclidean(2))" and checkpoint["prior"]["sphere"] == "uni"
+    assert checkpoint["manifold"] == "Product(Euclidean(3), Sphere(3), Euclidean(2))"
+    assert checkpoint["prior"]["sphere"] == "uni"
     out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "1", "--threads", "1")
     assert "(kitchen, step 3)" in out and "RMF-x1" in out and "NFE 1" in out
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
