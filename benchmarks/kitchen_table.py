@@ -113,7 +113,7 @@ def expert_ceiling(episodes):
 
 def format_table(table, subtasks, nfes, ceiling):
     cell = "| {:>5} {:<7}"
-    lines = ["Method          " + "".join(f"| NFE {n:<10}" for n in nfes) + "| subtasks per NFE",
+    lines = ["Method          " + "".join(f"| NFE {n:<9}" for n in nfes) + "| subtasks per NFE",
              "                " + "".join(cell.format("ours", "(paper)") for _ in nfes)]
     for run, row in table.items():
         paper = dict(zip((1, 2, 5, 10), PAPER.get(run, [float("nan")] * 4)))

@@ -30,7 +30,8 @@ action the end-effector pose that forward kinematics gives for the next step's j
 kitchen_expert.py generates our own, written in the same minari layout.
 
 Exports: To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, SUBTASKS, to_action, from_action, pin_quaternions,
-KitchenPoseEnv, state_observation, load_minari, load_d4rl, episodes_to_arrays, training_data, evaluate, table.
+KitchenPoseEnv, state_observation, load_minari, load_d4rl, load_demonstrations, episodes_to_arrays, training_data,
+evaluate, table.
 """
 import pathlib
 
