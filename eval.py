@@ -1,4 +1,4 @@
-"""Evaluate a trained policy: python eval.py [--ckpt PATH] --nfe 1 [2 5 10] [--json PATH] [--figure PATH].
+"""Evaluate a trained policy: python eval.py [--ckpt PATH | --task TASK] --nfe 1 [2 5 10] [--json PATH] [--figure PATH].
 
 Rebuilds the policy from the checkpoint alone (the newest runs/*/ckpt.pt by default), rolls it out on
 its task with each NFE budget, prints the scores in the layout of the paper's table for the task,
@@ -24,7 +24,9 @@ from policy import PAPER_NAMES, load_checkpoint, policy_from_checkpoint
 @dataclasses.dataclass
 class Args:
     ckpt: str = ""
-    """checkpoint file; default: the newest runs/*/ckpt.pt"""
+    """checkpoint file; default: the newest runs/*/ckpt.pt (of --task's runs, if given)"""
+    task: str = ""
+    """without --ckpt: take the newest checkpoint of this task's runs (runs/<task>-*/ckpt.pt)"""
     nfe: tuple[int, ...] = (1,)
     """NFE budgets to evaluate"""
     json: str = ""
@@ -41,10 +43,12 @@ class Args:
     """evaluation episodes on pusht and kitchen (0: the protocol's 50)"""
 
 
-def newest_checkpoint():
-    found = sorted(pathlib.Path("runs").glob("*/ckpt.pt"), key=lambda p: p.stat().st_mtime)
+def newest_checkpoint(task=""):
+    pattern = f"{task}-*/ckpt.pt" if task else "*/ckpt.pt"
+    found = sorted(pathlib.Path("runs").glob(pattern), key=lambda p: p.stat().st_mtime)
     if not found:
-        raise FileNotFoundError("no checkpoint under runs/; train one with python train.py --task lasa, or pass --ckpt")
+        raise FileNotFoundError(f"no checkpoint runs/{pattern}; train one with python train.py "
+                                f"--task {task or 'lasa'}, or pass --ckpt")
     return found[-1]
 
 
@@ -74,9 +78,11 @@ def main(argv=None):
     args = cli.parse(Args, argv, description=__doc__)
     if args.threads:
         torch.set_num_threads(args.threads)
-    ckpt_path = pathlib.Path(args.ckpt) if args.ckpt else newest_checkpoint()
+    ckpt_path = pathlib.Path(args.ckpt) if args.ckpt else newest_checkpoint(args.task)
     checkpoint = load_checkpoint(ckpt_path)
     config = checkpoint["config"]
+    if args.task and config["task"] != args.task:
+        raise ValueError(f"{ckpt_path} is a {config['task']} checkpoint, not {args.task}")
     policy = policy_from_checkpoint(checkpoint, ema=not args.raw)
     task = envs.load(config["task"])
     task_args = types.SimpleNamespace(**config, episodes=args.episodes)  # what evaluate() reads, e.g. .shape

@@ -2,6 +2,7 @@
 IK tracking of a reachable pose, joint limits under arbitrary commands, quaternion pinning, the D4RL and minari
 loaders on files written here, the expert and its generator's file, the evaluation loop, train/eval and Table III."""
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -238,3 +239,17 @@ def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos):
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     assert set(table["table"]) == {"rfmp-hemi"} and len(table["table"]["rfmp-hemi"]) == 1
     assert table["steps"] == {"rfmp-hemi": 2}
+
+
+def test_eval_picks_the_newest_checkpoint_of_the_task(tmp_path, monkeypatch):
+    import eval as evaluation
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no checkpoint runs/kitchen-"):
+        evaluation.newest_checkpoint("kitchen")
+    for age, name in ((100, "kitchen-rfmp-seed0"), (0, "lasa-WShape-rmfp-x1-seed0")):  # the LASA run is newer
+        (tmp_path / "runs" / name).mkdir(parents=True)
+        (tmp_path / "runs" / name / "ckpt.pt").write_bytes(b"")
+        os.utime(tmp_path / "runs" / name / "ckpt.pt", (1e9 - age, 1e9 - age))
+    assert evaluation.newest_checkpoint("kitchen") == pathlib.Path("runs/kitchen-rfmp-seed0/ckpt.pt")
+    assert evaluation.newest_checkpoint() == pathlib.Path("runs/lasa-WShape-rmfp-x1-seed0/ckpt.pt")
