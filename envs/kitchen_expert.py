@@ -107,7 +107,8 @@ class Expert:
                 for a in np.linspace(0, angle, steps + 1)[1:]]
 
     def plan(self, env, task):
-        """The waypoints (grasp point, quaternion, fingers, steps; steps 0: at the travel speed) of one subtask."""
+        """The waypoints (grasp point, quaternion, fingers, steps) of one subtask; steps 0 travels at the episode's
+        speed, SETTLE travels and then holds until the hand is there, APPROACH goes in slowly and holds."""
         back = np.array([0.0, -0.12, 0.0])
         if task == "slide cabinet":
             handle = env.site("slide_site") + [0.0, 0.0, -0.09] + self.jitter()
