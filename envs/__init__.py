@@ -10,7 +10,7 @@
 """
 import importlib
 
-TASKS = ("lasa", "pusht", "yam")
+TASKS = ("lasa", "pusht", "kitchen", "yam")
 
 
 def load(task):
