@@ -1,4 +1,4 @@
-"""Train a policy on a benchmark: python train.py --task lasa|pusht|kitchen
+"""Train a policy on a benchmark: python train.py --task lasa|pusht|kitchen|yam
 [--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp] [--shape WShape] [--pusht-data FILE] [--kitchen-data FILE]
 [--prior hemi|uni|wrapped] [--epochs N] [--seed S] [--out DIR] [--resume];
 python train.py --help lists every option.
