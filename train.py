@@ -1,6 +1,6 @@
-"""Train a policy on a benchmark: python train.py --task lasa|pusht|toolhang|transport
-[--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp] [--shape WShape] [--pusht-data FILE] [--robomimic-data FILE.hdf5]
-[--epochs N] [--seed S] [--out DIR] [--resume];
+"""Train a policy on a benchmark: python train.py --task lasa|pusht|kitchen|yam|toolhang|transport
+[--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp] [--shape WShape] [--pusht-data FILE] [--kitchen-data FILE]
+[--robomimic-data FILE.hdf5] [--prior hemi|uni|wrapped] [--epochs N] [--seed S] [--out DIR] [--resume];
 python train.py --help lists every option.
 
 AdamW with a linear warm-up then cosine decay (Sec. III-C); an exponential moving average (EMA) of the
@@ -44,7 +44,8 @@ class NetArgs:
 @dataclasses.dataclass
 class Args:
     task: str = "lasa"
-    """benchmark to train on: lasa (spherical LASA), pusht (spherical Push-T), toolhang or transport (Robomimic)"""
+    """benchmark to train on: lasa (spherical LASA), pusht (spherical Push-T), kitchen (Franka Kitchen), yam
+    (the real arm's recordings), toolhang or transport (Robomimic)"""
     method: str = "rmfp-x1"
     """rmfp-x1 (endpoint head), rmfp-v (velocity head), or a baseline: rfmp, rdp-eps, rdp-x, dp"""
     shape: str = "WShape"
@@ -55,6 +56,15 @@ class Args:
     pusht_obs: str = "state"
     """Push-T observation: state (9 block keypoints and the agent position) or image (the agent position and a
     96 x 96 frame, through a ResNet-18)"""
+    yam_data: str = "data/yam"
+    """YAM demonstrations: the folder robot/record.py writes"""
+    yam_obs: str = "cameras"
+    """YAM observation: cameras (proprioception and both cameras) or state (proprioception only)"""
+    yam_holdout: int = 0
+    """YAM episodes (the last ones of --yam-data) left out of training for eval.py's open-loop score"""
+    kitchen_data: str = "data/kitchen_expert.hdf5"
+    """Franka Kitchen demonstrations: our expert's hdf5 (generated on first use if it is the default and missing),
+    a minari main_data.hdf5 or a D4RL kitchen hdf5"""
     robomimic_data: str = ""
     """Robomimic demonstrations, an hdf5 file in robomimic's layout (theirs or our expert's); default
     data/<task>_expert.hdf5, recorded by the scripted expert on first use"""
@@ -62,7 +72,8 @@ class Args:
     """Robomimic observation: state (robomimic's low-dimensional keys) or image (adds their cameras, through a
     ResNet-18 each)"""
     epochs: int = 0
-    """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht, 50 on robomimic)"""
+    """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht, 20 on kitchen, 50 on
+    robomimic)"""
     batch_size: int = 64
     """chunks per gradient step"""
     lr: float = 3e-3
@@ -191,7 +202,10 @@ def main(argv=None):
     path, step = folder / "ckpt.pt", 0
     if args.resume and path.exists():
         state = load_checkpoint(path)
-        changed = [k for k, v in dataclasses.asdict(args).items() if k not in RESUMABLE and state["config"].get(k) != v]
+        # an option newer than the checkpoint counts as unchanged while it keeps its default
+        defaults = dataclasses.asdict(Args())
+        changed = [k for k, v in dataclasses.asdict(args).items()
+                   if k not in RESUMABLE and state["config"].get(k, defaults[k]) != v]
         if changed:
             raise ValueError(f"{path} was written with other values of {', '.join(changed)}; resume with the same options")
         if state.get("world_size", 1) != world:

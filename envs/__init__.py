@@ -11,7 +11,7 @@ a module that serves several tasks (robomimic.py: toolhang, transport) gives eac
 """
 import importlib
 
-TASKS = ("lasa", "pusht", "toolhang", "transport")
+TASKS = ("lasa", "pusht", "kitchen", "yam", "toolhang", "transport")
 MODULES = {"toolhang": "robomimic", "transport": "robomimic"}  # tasks that share a module
 
 
