@@ -1,6 +1,6 @@
-"""Train a policy on a benchmark: python train.py --task lasa|pusht|kitchen|yam
+"""Train a policy on a benchmark: python train.py --task lasa|pusht|kitchen|yam|toolhang|transport
 [--method rmfp-x1|rmfp-v|rfmp|rdp-eps|rdp-x|dp] [--shape WShape] [--pusht-data FILE] [--kitchen-data FILE]
-[--prior hemi|uni|wrapped] [--epochs N] [--seed S] [--out DIR] [--resume];
+[--robomimic-data FILE.hdf5] [--prior hemi|uni|wrapped] [--epochs N] [--seed S] [--out DIR] [--resume];
 python train.py --help lists every option.
 
 AdamW with a linear warm-up then cosine decay (Sec. III-C); an exponential moving average (EMA) of the
@@ -44,8 +44,8 @@ class NetArgs:
 @dataclasses.dataclass
 class Args:
     task: str = "lasa"
-    """benchmark to train on: lasa (spherical LASA), pusht (spherical Push-T), kitchen (Franka Kitchen) or yam
-    (the real arm's recordings)"""
+    """benchmark to train on: lasa (spherical LASA), pusht (spherical Push-T), kitchen (Franka Kitchen), yam
+    (the real arm's recordings), toolhang or transport (Robomimic)"""
     method: str = "rmfp-x1"
     """rmfp-x1 (endpoint head), rmfp-v (velocity head), or a baseline: rfmp, rdp-eps, rdp-x, dp"""
     shape: str = "WShape"
@@ -65,8 +65,15 @@ class Args:
     kitchen_data: str = "data/kitchen_expert.hdf5"
     """Franka Kitchen demonstrations: our expert's hdf5 (generated on first use if it is the default and missing),
     a minari main_data.hdf5 or a D4RL kitchen hdf5"""
+    robomimic_data: str = ""
+    """Robomimic demonstrations, an hdf5 file in robomimic's layout (theirs or our expert's); default
+    data/<task>_expert.hdf5, recorded by the scripted expert on first use"""
+    robomimic_obs: str = "state"
+    """Robomimic observation: state (robomimic's low-dimensional keys) or image (adds their cameras, through a
+    ResNet-18 each)"""
     epochs: int = 0
-    """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht, 20 on kitchen)"""
+    """passes over the training windows (0: the task's EPOCHS, 100 on lasa, 10 on pusht, 20 on kitchen, 50 on
+    robomimic)"""
     batch_size: int = 64
     """chunks per gradient step"""
     lr: float = 3e-3
