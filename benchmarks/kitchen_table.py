@@ -15,7 +15,6 @@ import concurrent.futures
 import dataclasses
 import json
 import pathlib
-import subprocess
 import sys
 import time
 
@@ -28,6 +27,7 @@ import cli  # noqa: E402
 from envs import kitchen  # noqa: E402
 from envs.kitchen_expert import expert_episode, generate  # noqa: E402
 from policy import PAPER_NAMES  # noqa: E402
+from runs import train_and_eval  # noqa: E402
 
 FLOWS = ("rfmp", "rmfp-v", "rmfp-x1")
 PAPER = {  # Table III of the paper: success rate (%) at NFE 1, 2, 5, 10
@@ -77,32 +77,6 @@ def paper_name(run):
     return run
 
 
-def train_and_eval(folder, method, prior, args, epochs, extra):
-    """Train (or resume, or keep) one run, then evaluate it at every NFE; returns its eval JSON and wall times."""
-    folder.mkdir(parents=True, exist_ok=True)
-    log = open(folder / "log.txt", "a")
-    scores, times = folder / "eval.json", {}
-    done = scores.exists() and json.loads(scores.read_text())["config"]["epochs"] == epochs
-    if not done:
-        train_cmd = [sys.executable, "train.py", "--task", "kitchen", "--method", method, "--prior", prior,
-                     "--kitchen-data", args.data, "--seed", str(args.seed), "--epochs", str(epochs), "--threads", "1",
-                     "--out", str(folder), *extra]
-        if (folder / "ckpt.pt").exists():
-            train_cmd.append("--resume")
-        start = time.time()
-        subprocess.run(train_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
-        times["train_s"] = time.time() - start
-        start = time.time()
-        eval_cmd = [sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), "--nfe", *map(str, args.nfe),
-                    "--episodes", str(args.episodes), "--threads", "1"]
-        subprocess.run(eval_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
-        times["eval_s"] = time.time() - start
-        (folder / "times.json").write_text(json.dumps(times))
-    elif (folder / "times.json").exists():
-        times = json.loads((folder / "times.json").read_text())
-    return json.loads(scores.read_text()), times
-
-
 def expert_ceiling(episodes):
     """The expert's success rate (%) and mean number of subtasks on the first evaluation episodes."""
     if episodes == 0:
@@ -138,8 +112,10 @@ def main(argv=None):
     runs = [(m, p) for m in args.methods for p in (args.priors if m in FLOWS else ("hemi",))]
     results, times = {}, {}
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-        futures = {pool.submit(train_and_eval, out / f"{label(m, p)}-seed{args.seed}", m, p, args, epochs, extra):
-                   label(m, p) for m, p in runs}
+        futures = {pool.submit(train_and_eval, out / f"{label(m, p)}-seed{args.seed}",
+                               ["--task", "kitchen", "--method", m, "--prior", p, "--kitchen-data", args.data,
+                                "--seed", args.seed, *extra],
+                               ["--nfe", *args.nfe, "--episodes", args.episodes], epochs): label(m, p) for m, p in runs}
         for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
             run = futures[future]
             results[run], times[run] = future.result()

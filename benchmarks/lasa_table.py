@@ -15,7 +15,6 @@ import dataclasses
 import json
 import os
 import pathlib
-import subprocess
 import sys
 import time
 
@@ -27,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 import cli  # noqa: E402
 from envs.lasa import BENCHMARK  # noqa: E402
 from policy import PAPER_NAMES  # noqa: E402
+from runs import train_and_eval  # noqa: E402
 
 NFES = (1, 2, 5, 10)
 PAPER = {  # Table I of the paper: (DTW, Jerk) at NFE 1, 2, 5, 10
@@ -57,22 +57,6 @@ class Args:
 def default_epochs():
     from envs.lasa import EPOCHS
     return EPOCHS
-
-
-def train_and_eval(folder, method, shape, seed, epochs, extra):
-    """Train (or resume, or keep) one run, then evaluate it at every NFE; returns its eval JSON."""
-    folder.mkdir(parents=True, exist_ok=True)
-    log = open(folder / "log.txt", "a")
-    scores = folder / "eval.json"
-    if not (scores.exists() and json.loads(scores.read_text())["config"]["epochs"] == epochs):
-        train_cmd = [sys.executable, "train.py", "--task", "lasa", "--method", method, "--shape", shape, "--seed",
-                     str(seed), "--epochs", str(epochs), "--threads", "1", "--out", str(folder), *extra]
-        if (folder / "ckpt.pt").exists():
-            train_cmd.append("--resume")
-        subprocess.run(train_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
-        subprocess.run([sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), "--nfe", *map(str, NFES),
-                        "--threads", "1"], cwd=ROOT, stdout=log, stderr=log, check=True)
-    return json.loads(scores.read_text())
 
 
 def summarise(runs, methods):
@@ -127,10 +111,11 @@ def main(argv=None):
     jobs = [(m, s) for s in args.shapes for m in args.methods]
     start, runs = time.time(), {}
     with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-        futures = {pool.submit(train_and_eval, out / f"{s}-{m}-seed{args.seed}", m, s, args.seed, epochs, extra): (m, s)
-                   for m, s in jobs}
+        futures = {pool.submit(train_and_eval, out / f"{s}-{m}-seed{args.seed}",
+                               ["--task", "lasa", "--method", m, "--shape", s, "--seed", args.seed, *extra],
+                               ["--nfe", *NFES], epochs): (m, s) for m, s in jobs}
         for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-            runs[futures[future]] = future.result()
+            runs[futures[future]] = future.result()[0]
             print(f"[{i}/{len(jobs)}] {futures[future][1]} {futures[future][0]} done ({time.time() - start:.0f} s)", flush=True)
     table = summarise(runs, args.methods)
     text = format_table(table)

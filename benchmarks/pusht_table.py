@@ -15,7 +15,6 @@ import dataclasses
 import json
 import os
 import pathlib
-import subprocess
 import sys
 import time
 
@@ -28,6 +27,7 @@ import cli  # noqa: E402
 from envs import pusht  # noqa: E402
 from envs.pusht_expert import expert_episode, generate  # noqa: E402
 from policy import PAPER_NAMES  # noqa: E402
+from runs import train_and_eval  # noqa: E402
 
 NFES = (1, 2, 5, 10)
 PAPER = {  # Table II of the paper: coverage (%) at NFE 1, 2, 5, 10
@@ -57,32 +57,6 @@ class Args:
     """evaluation episodes per NFE (the protocol's 50)"""
     jobs: int = 0
     """parallel training processes (0: one per CPU core)"""
-
-
-def train_and_eval(folder, method, args, epochs, extra):
-    """Train (or resume, or keep) one run, then evaluate it at every NFE; returns its eval JSON and wall times."""
-    folder.mkdir(parents=True, exist_ok=True)
-    log = open(folder / "log.txt", "a")
-    scores = folder / "eval.json"
-    times = {}
-    done = scores.exists() and json.loads(scores.read_text())["config"]["epochs"] == epochs
-    if not done:
-        train_cmd = [sys.executable, "train.py", "--task", "pusht", "--method", method, "--pusht-data", args.data,
-                     "--seed", str(args.seed), "--epochs", str(epochs), "--threads", "1", "--out", str(folder), *extra]
-        if (folder / "ckpt.pt").exists():
-            train_cmd.append("--resume")
-        start = time.time()
-        subprocess.run(train_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
-        times["train_s"] = time.time() - start
-        start = time.time()
-        eval_cmd = [sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), "--nfe", *map(str, NFES),
-                    "--episodes", str(args.episodes), "--threads", "1"]
-        subprocess.run(eval_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
-        times["eval_s"] = time.time() - start
-        (folder / "times.json").write_text(json.dumps(times))
-    elif (folder / "times.json").exists():
-        times = json.loads((folder / "times.json").read_text())
-    return json.loads(scores.read_text()), times
 
 
 def expert_ceiling(episodes):
@@ -116,7 +90,9 @@ def main(argv=None):
     order = sorted(args.methods, key=lambda m: not m.startswith("rmfp"))  # the slowest runs first
     runs, times = {}, {}
     with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-        futures = {pool.submit(train_and_eval, out / f"{m}-seed{args.seed}", m, args, epochs, extra): m for m in order}
+        futures = {pool.submit(train_and_eval, out / f"{m}-seed{args.seed}",
+                               ["--task", "pusht", "--method", m, "--pusht-data", args.data, "--seed", args.seed, *extra],
+                               ["--nfe", *NFES, "--episodes", args.episodes], epochs): m for m in order}
         for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
             method = futures[future]
             runs[method], times[method] = future.result()

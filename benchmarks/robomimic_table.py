@@ -14,7 +14,6 @@ import concurrent.futures
 import dataclasses
 import json
 import pathlib
-import subprocess
 import sys
 import time
 
@@ -26,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 import cli  # noqa: E402
 from envs import robomimic  # noqa: E402
 from policy import PAPER_NAMES  # noqa: E402
+from runs import train_and_eval  # noqa: E402
 
 NFES = (1, 2, 5, 10)
 PAPER = {  # success rate (%) at NFE 1, 2, 5, 10
@@ -59,31 +59,6 @@ class Args:
     """steps per evaluation episode (0: the protocol's 700); shorter for quick looks only"""
     jobs: int = 1
     """parallel train-and-evaluate processes"""
-
-
-def train_and_eval(folder, method, args, data, epochs, extra):
-    """Train (or resume, or keep) one run, then evaluate it at every NFE; returns its eval JSON and wall times."""
-    folder.mkdir(parents=True, exist_ok=True)
-    log = open(folder / "log.txt", "a")
-    scores, times = folder / "eval.json", {}
-    done = scores.exists() and json.loads(scores.read_text())["config"]["epochs"] == epochs
-    if not done:
-        train_cmd = [sys.executable, "train.py", "--task", args.task, "--method", method, "--robomimic-data", str(data),
-                     "--seed", str(args.seed), "--epochs", str(epochs), "--threads", "1", "--out", str(folder), *extra]
-        if (folder / "ckpt.pt").exists():
-            train_cmd.append("--resume")
-        start = time.time()
-        subprocess.run(train_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
-        times["train_s"] = time.time() - start
-        start = time.time()
-        eval_cmd = [sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), "--nfe", *map(str, NFES),
-                    "--episodes", str(args.episodes), "--horizon", str(args.horizon), "--threads", "1"]
-        subprocess.run(eval_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
-        times["eval_s"] = time.time() - start
-        (folder / "times.json").write_text(json.dumps(times))
-    elif (folder / "times.json").exists():
-        times = json.loads((folder / "times.json").read_text())
-    return json.loads(scores.read_text()), times
 
 
 def expert_ceiling(data):
@@ -124,7 +99,9 @@ def main(argv=None):
     order = sorted(args.methods, key=lambda m: not m.startswith("rmfp"))  # the slowest runs first
     runs, times = {}, {}
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-        futures = {pool.submit(train_and_eval, out / f"{m}-seed{args.seed}", m, args, data, epochs, extra): m
+        futures = {pool.submit(train_and_eval, out / f"{m}-seed{args.seed}",
+                               ["--task", args.task, "--method", m, "--robomimic-data", data, "--seed", args.seed, *extra],
+                               ["--nfe", *NFES, "--episodes", args.episodes, "--horizon", args.horizon], epochs): m
                    for m in order}
         for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
             method = futures[future]
