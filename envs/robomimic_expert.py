@@ -11,12 +11,19 @@ across the handle it grasps. A script is one Python generator per arm yielding a
 has ended holds its pose. The arms meet through flags (the handover).
 
 Transport (both arms, 14-D): robot1 (the far table) picks the trash cube out of the target bin and drops it in the
-trash bin, then waits at the handover point; meanwhile robot0 lifts the lid off the start bin and sets it down on
-its table, grasps the hammer's handle a little off its centre, lifts it, turns it so the handle points along +y,
-and holds it over the gap between the tables; robot1 grasps the other end of the handle (nearer the middle when the
-heavy head is on robot0's side, so that it does not carry the hammer by a long lever), robot0 lets go and backs
-off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it. Tool Hang: no
-expert yet (see `toolhang_script`).
+trash bin (again, up to three times, while the cube is not touching the trash bin's floor), then waits at the
+handover point; meanwhile robot0 lifts the lid off the start bin and sets it down on its table, grasps the hammer's
+handle a little off its centre, slides it to the middle of the bin (a head lifted from beside a wall catches on
+it), lifts it at half speed to just over the walls (1.0 m: higher, this close to its base, robot0's elbow reaches
+its joint limit, the hand drifts towards the base and the handle strikes the near wall), and if the hammer is not
+in its hand or hangs steeply tilted, sets it down and grasps it again from above (three tries); it turns the
+hammer so the handle points along +y and holds it over the gap between the tables, shifted (at most 5 cm) so that
+robot1's grasp point lies where it would on a level handle; robot1 grasps the other end of the handle (nearer the
+middle when the heavy head is on robot0's side, so that it does not carry the hammer by a long lever), robot0 lets
+go and backs off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it.
+Measured (`python envs/robomimic_expert.py --task transport --episodes 20 --seed S`): 20 of 20 on seeds 0 to 19,
+which it was tuned on, and 19 of 20 on the unseen evaluation seeds 100000 to 100019 (see the README). Tool Hang:
+no expert yet (see `toolhang_script`).
 
 Demonstrations follow robomimic: at each step the observation before the step, the action, reward, done (1 at
 success) and the flattened MuJoCo state; an episode ends 10 steps after the task first succeeds, or at 700
@@ -71,10 +78,10 @@ class Arm:
         yaw = np.arctan2(direction[1], direction[0]) - np.arctan2(self.down[1, 0], self.down[0, 0])
         return reference + (yaw - reference + np.pi / 2) % np.pi - np.pi / 2
 
-    def action(self, target, yaw, grip):
+    def action(self, target, yaw, grip, speed=1.0):
         position, rotation = self.pose()
         delta = np.asarray(target, float) - position
-        delta *= min(1.0, POS_STEP / (np.linalg.norm(delta) + 1e-12))
+        delta *= min(1.0, speed * POS_STEP / (np.linalg.norm(delta) + 1e-12))
         turn = Rotation.from_matrix(self.rotation(yaw) @ rotation.T).as_rotvec()
         turn *= min(1.0, ROT_STEP / (np.linalg.norm(turn) + 1e-12))
         self.grip, self.target = grip, (np.asarray(target, float), yaw)
@@ -85,14 +92,15 @@ class Arm:
         angle = Rotation.from_matrix(self.rotation(yaw) @ rotation.T).magnitude()
         return np.linalg.norm(np.asarray(target, float) - position), angle
 
-    def move(self, target, yaw, grip, tolerance=0.01, max_steps=120):
-        """Yield actions towards a waypoint (target may be a callable, re-read every step) until within tolerance."""
+    def move(self, target, yaw, grip, tolerance=0.01, max_steps=120, speed=1.0):
+        """Yield actions towards a waypoint (target may be a callable, re-read every step) until within tolerance;
+        speed scales the largest step (1: the controller's 5 cm)."""
         for _ in range(max_steps):
             goal = target() if callable(target) else target
             distance, angle = self.error(goal, yaw)
             if distance < tolerance and angle < 0.05:
                 return
-            yield self.action(goal, yaw, grip)
+            yield self.action(goal, yaw, grip, speed)
 
     def hold(self, target, yaw, grip, steps):
         for _ in range(steps):
@@ -130,6 +138,39 @@ def transport_script(env, rng):
     if head_side() < 0:
         handover[1], grasp0, grasp1 = -0.06, -0.085, 0.035
 
+    bin_centre = transport.lid_handle_pos.copy()  # the lid starts centred on the start bin
+
+    def hammer_middle():  # the middle of the hammer's extent along its handle, 2.5 cm from the handle's centre
+        return transport.payload_pos + 0.025 * Rotation.from_quat(transport.payload_quat).as_matrix()[:, 2]
+
+    def held_by(arm, t):  # the hand within 4 cm of its grasp point t on the handle, the hammer off the bin floor
+        return np.linalg.norm(arm.pose()[0] - on_handle(t)()) < 0.04 and transport.payload_pos[2] > 0.9
+
+    def grasp_hammer(tries=3):
+        """robot0 grasps the handle, slides the hammer to the middle of the bin (clear of the walls, which catch its
+        head when it is lifted from beside one), lifts it, and starts again from above when it is not held or hangs
+        steeply tilted in the fingers."""
+        for _ in range(tries):
+            axis = handle_axis()
+            yaw = arm0.closing_yaw(np.cross([0.0, 0.0, 1.0], axis))
+            grasp = on_handle(grasp0)
+            yield from arm0.move(lambda: grasp() * [1, 1, 0] + [0, 0, 1.02], yaw, OPEN, tolerance=0.02)  # over the wall
+            yield from arm0.move(lambda: grasp() + [0, 0, 0.1], yaw, OPEN, tolerance=0.01)
+            yield from arm0.move(lambda: grasp() + [0, 0, 0.002], yaw, OPEN, tolerance=0.006)
+            yield from arm0.hold(grasp(), yaw, CLOSED, 12)
+            hand = arm0.pose()[0] + (bin_centre - hammer_middle()) * [1, 1, 0]
+            yield from arm0.move(hand + [0, 0, 0.015], yaw, CLOSED, tolerance=0.01, max_steps=60)
+            # straight up, at half speed, and only just over the walls (1.0 m): the hand is near robot0's base here,
+            # and higher up (the old 1.12 m) its elbow reaches its joint limit, the hand drifts towards the base and
+            # the handle strikes the bin's near wall and is knocked out of the fingers
+            yield from arm0.move(hand * [1, 1, 0] + [0, 0, 1.0], yaw, CLOSED, tolerance=0.015, speed=0.5)
+            if held_by(arm0, grasp0) and abs(handle_axis()[2]) < 0.35:
+                return
+            if held_by(arm0, grasp0):  # held but steeply tilted (robot1 could not reach its end): set it back down
+                yield from arm0.move(hand * [1, 1, 0] + [0, 0, 0.9], yaw, CLOSED, tolerance=0.015, speed=0.5)
+            yield from arm0.hold(arm0.pose()[0], yaw, OPEN, 8)  # dropped: let go and try again from above
+            yield from arm0.hold(lambda: arm0.pose()[0], yaw, OPEN, 10)  # the hammer settles
+
     def robot0():
         handle = transport.lid_handle_pos.copy()
         yaw = arm0.closing_yaw(Rotation.from_quat(transport.lid_handle_quat).as_matrix()[:, 0])
@@ -142,34 +183,40 @@ def transport_script(env, rng):
         yield from arm0.move(place, yaw, CLOSED, tolerance=0.015)
         yield from arm0.hold(place, yaw, OPEN, 6)
         yield from arm0.move(place + [0, 0, 0.2], yaw, OPEN, tolerance=0.03)
-        axis = handle_axis()
-        yaw = arm0.closing_yaw(np.cross([0.0, 0.0, 1.0], axis))
-        grasp = on_handle(grasp0)
-        yield from arm0.move(lambda: grasp() * [1, 1, 0] + [0, 0, lift], yaw, OPEN, tolerance=0.02)  # over the bin wall
-        yield from arm0.move(lambda: grasp() + [0, 0, 0.1], yaw, OPEN, tolerance=0.01)
-        yield from arm0.move(lambda: grasp() + [0, 0, 0.002], yaw, OPEN, tolerance=0.006)
-        yield from arm0.hold(grasp(), yaw, CLOSED, 12)
-        yield from arm0.move(lambda: arm0.pose()[0] * [1, 1, 0] + [0, 0, lift], yaw, CLOSED, tolerance=0.02)
+        yield from grasp_hammer()
         yield from arm0.move(handover + [0, 0, lift - handover[2]], 0.0, CLOSED, tolerance=0.02)
         yield from arm0.move(handover, 0.0, CLOSED, tolerance=0.008)
+        yield from arm0.hold(handover, 0.0, CLOSED, 10)  # the hammer stops swinging
+        # a hammer that has turned or tilted in the fingers puts robot1's grasp point out of its reach: shift the
+        # hand (by at most 5 cm) so that the point lies where it would on a level handle along +y
+        hand = arm0.pose()[0]
+        off = (grasp1 - grasp0) * np.array([0.0, 1.0, 0.0]) - (on_handle(grasp1)() - hand)
+        hand = handover + np.clip(off, -0.05, 0.05)
+        yield from arm0.move(hand, 0.0, CLOSED, tolerance=0.008, max_steps=40)
         flags["holding"] = True
         while not flags["grasped"]:
-            yield arm0.action(handover, 0.0, CLOSED)
-        yield from arm0.hold(handover, 0.0, OPEN, 15)  # fingers wide open before leaving the handle
-        yield from arm0.move(handover + [0, 0, 0.08], 0.0, OPEN, tolerance=0.02)
+            yield arm0.action(hand, 0.0, CLOSED)
+        yield from arm0.hold(hand, 0.0, OPEN, 15)  # fingers wide open before leaving the handle
+        yield from arm0.move(hand + [0, 0, 0.08], 0.0, OPEN, tolerance=0.02)
         flags["released"] = True
-        yield from arm0.move(handover + [0, -0.15, 0.1], 0.0, OPEN, tolerance=0.03)
+        yield from arm0.move(hand + [0, -0.15, 0.1], 0.0, OPEN, tolerance=0.03)
 
     def robot1():
-        trash = transport.trash_pos.copy()
-        yaw = arm1.closing_yaw(Rotation.from_quat(transport.trash_quat).as_matrix()[:, 0])
-        yield from arm1.move(trash + [0, 0, 0.1], yaw, OPEN)
-        yield from arm1.move(trash + [0, 0, 0.0], yaw, OPEN, tolerance=0.006)
-        yield from arm1.hold(trash, yaw, CLOSED, 10)
-        yield from arm1.move(trash + [0, 0, lift - trash[2]], yaw, CLOSED, tolerance=0.02)
-        over = transport.trash_bin_pos + [0, 0, lift - transport.trash_bin_pos[2]]
-        yield from arm1.move(over, yaw, CLOSED, tolerance=0.02)
-        yield from arm1.hold(over, yaw, OPEN, 8)
+        for attempt in range(3):  # again if the cube did not land in the trash bin
+            trash = transport.trash_pos.copy()
+            yaw = arm1.closing_yaw(Rotation.from_quat(transport.trash_quat).as_matrix()[:, 0])
+            if attempt:
+                yield from arm1.move(trash * [1, 1, 0] + [0, 0, lift], yaw, OPEN, tolerance=0.02)
+            yield from arm1.move(trash + [0, 0, 0.1], yaw, OPEN)
+            yield from arm1.move(trash + [0, 0, 0.0], yaw, OPEN, tolerance=0.006)
+            yield from arm1.hold(trash, yaw, CLOSED, 10)
+            yield from arm1.move(trash + [0, 0, lift - trash[2]], yaw, CLOSED, tolerance=0.02)
+            over = transport.trash_bin_pos + [0, 0, lift - transport.trash_bin_pos[2]]
+            yield from arm1.move(over, yaw, CLOSED, tolerance=0.02)
+            yield from arm1.hold(over, yaw, OPEN, 8)
+            yield from arm1.hold(over, yaw, OPEN, 12)  # the cube lands and settles
+            if transport.trash_in_trash_bin:
+                break
         wait = handover + [0, 0.25, 0.15]  # clear of the hammer that robot0 brings
         yield from arm1.move(wait, 0.0, OPEN, tolerance=0.02)
         while not flags["holding"]:
