@@ -22,7 +22,8 @@ robot1's grasp point lies where it would on a level handle; robot1 grasps the ot
 middle when the heavy head is on robot0's side, so that it does not carry the hammer by a long lever), robot0 lets
 go and backs off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it.
 Measured (`python envs/robomimic_expert.py --task transport --episodes 20 --seed S`): 20 of 20 on seeds 0 to 19,
-which it was tuned on, and 19 of 20 on the unseen evaluation seeds 100000 to 100019 (see the README). Tool Hang:
+which it was tuned on, 19 of 20 on the unseen evaluation seeds 100000 to 100019 and 20 of 20 on 100020 to
+100039 (see the README). Tool Hang:
 no expert yet (see `toolhang_script`).
 
 Demonstrations follow robomimic: at each step the observation before the step, the action, reward, done (1 at
