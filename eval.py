@@ -87,7 +87,8 @@ def main(argv=None):
         raise ValueError(f"{ckpt_path} is a {config['task']} checkpoint, not {args.task}")
     policy = policy_from_checkpoint(checkpoint, ema=not args.raw)
     task = envs.load(config["task"])
-    task_args = types.SimpleNamespace(**config, episodes=args.episodes, horizon=args.horizon)  # what evaluate() reads, e.g. .shape
+    # what evaluate() reads, e.g. .shape
+    task_args = types.SimpleNamespace(**config, episodes=args.episodes, horizon=args.horizon)
     results = []
     for nfe in tqdm(args.nfe, desc="rollouts per NFE", leave=False):
         generator = torch.Generator().manual_seed(args.seed)

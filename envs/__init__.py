@@ -6,6 +6,9 @@
     evaluate(policy, args) -> dict    closed-loop scores of policy(obs (B, To, obs_dim)) -> (B, Tp, D)
     table(name, results), save_figure(results, path, title)   optional: eval.py's printout and picture
 
+With cameras, obs is a dict {"state": (N, To, obs_dim), camera: (N, To, H, W, 3) uint8, ...} in both places
+(policy.py and nets.VisionEncoder read it).
+
 `load(task)` imports the module of a --task name, so that one benchmark's simulator is not needed by another;
 a module that serves several tasks (robomimic.py: toolhang, transport) gives each its interface by for_task(task).
 """

@@ -4,8 +4,6 @@ loaders on files written here, the expert and its generator's file, the evaluati
 import json
 import os
 import pathlib
-import subprocess
-import sys
 import types
 
 import h5py
@@ -16,16 +14,10 @@ import torch
 from envs import kitchen
 from envs.kitchen_control import REST, PoseController, quat_conjugate, quat_multiply, rotvec
 from envs.kitchen_expert import about_axis, expert_episode, generate
-
-ROOT = pathlib.Path(__file__).parent.parent
-TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1"]
+from scripts import TINY, run
 
 
-def run(script, *args):
-    result = subprocess.run([sys.executable, script, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    if result.returncode:
-        raise AssertionError(f"{script} {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
-    return result.stdout
+
 
 
 @pytest.fixture(scope="module")
@@ -224,7 +216,7 @@ def test_train_then_eval_on_kitchen(tmp_path, demos):
     checkpoint = torch.load(tmp_path / "ckpt.pt", weights_only=True)
     assert checkpoint["manifold"] == "Product(Euclidean(3), Sphere(3), Euclidean(2))"
     assert checkpoint["prior"]["sphere"] == "uni"
-    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "1", "--threads", "1")
+    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "1", "--threads", "1").stdout
     assert "(kitchen, step 3)" in out and "RMF-x1" in out and "NFE 1" in out
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
     assert len(results) == 1 and len(results[0]["per_episode"]) == 1
@@ -234,7 +226,7 @@ def test_train_then_eval_on_kitchen(tmp_path, demos):
 def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos):
     out = run("benchmarks/kitchen_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
               "--data", str(demos[0]), "--epochs", "1", "--episodes", "1", "--expert-episodes", "0", "--nfe", "1",
-              "--", *TINY, "--max-steps", "2")
+              "--", *TINY, "--max-steps", "2").stdout
     assert "Table III" in out and "RFM-hemi" in out and "(20.6)" in out and "Expert" in out
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     assert set(table["table"]) == {"rfmp-hemi"} and len(table["table"]["rfmp-hemi"]) == 1

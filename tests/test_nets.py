@@ -4,8 +4,8 @@ import math
 import pytest
 import torch
 
-from nets import (ConditionalResidualBlock1D, ConditionalUnet1D, PolicyNet, ResNet18, SinusoidalTimeEmbedding, StateEncoder,
-                  VisionEncoder)
+from nets import (ConditionalResidualBlock1D, ConditionalUnet1D, PolicyNet, ResNet18, SinusoidalTimeEmbedding,
+                  StateEncoder, VisionEncoder)
 
 
 def small_net(n_times=2):

@@ -1,9 +1,6 @@
 """envs/pusht.py and envs/pusht_expert.py: coverage against hand-computed overlaps, the S^2 map, determinism,
 the replay loader on Diffusion Policy's layout, the generator's file, the expert, and the evaluation loop."""
 import json
-import pathlib
-import subprocess
-import sys
 import types
 
 import numpy as np
@@ -11,16 +8,10 @@ import pytest
 
 from envs import pusht
 from envs.pusht_expert import expert_episode, generate
-
-ROOT = pathlib.Path(__file__).parent.parent
-TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1"]
+from scripts import TINY, run
 
 
-def run(script, *args):
-    result = subprocess.run([sys.executable, script, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    if result.returncode:
-        raise AssertionError(f"{script} {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
-    return result.stdout
+
 
 
 def shifted_goal(dx, dy=0.0, dangle=0.0):
@@ -183,7 +174,8 @@ def demos(tmp_path_factory):
 def test_train_then_eval_on_pusht(tmp_path, demos):
     run("train.py", "--task", "pusht", "--method", "rmfp-v", "--pusht-data", str(demos), "--max-steps", "3",
         *TINY, "--out", str(tmp_path))
-    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "2", "--episodes", "2", "--threads", "1")
+    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "2", "--episodes", "2",
+              "--threads", "1").stdout
     assert "(pusht, step 3)" in out and "RMF-v" in out and "NFE 2" in out
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
     assert [r["nfe"] for r in results] == [1, 2] and all(len(r["per_episode"]) == 2 for r in results)
@@ -193,7 +185,7 @@ def test_train_then_eval_on_pusht(tmp_path, demos):
 
 def test_pusht_table_benchmark_runs_end_to_end(tmp_path, demos):
     out = run("benchmarks/pusht_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--data", str(demos),
-              "--epochs", "1", "--episodes", "2", "--jobs", "1", "--", *TINY, "--max-steps", "2")
+              "--epochs", "1", "--episodes", "2", "--jobs", "1", "--", *TINY, "--max-steps", "2").stdout
     assert "Table II" in out and "RFM " in out and "(67.9)" in out and "(84.7)" in out and "Expert" in out
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     assert set(table["table"]) == {"rfmp"} and len(table["table"]["rfmp"]) == 4
@@ -215,7 +207,8 @@ def test_image_training_data_are_the_frames_of_the_recorded_states(demos):
 def test_train_then_eval_on_pusht_images(tmp_path, demos):
     run("train.py", "--task", "pusht", "--pusht-obs", "image", "--method", "rmfp-x1", "--pusht-data", str(demos),
         "--max-steps", "2", "--batch-size", "4", *TINY, "--out", str(tmp_path))
-    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "2", "--threads", "1")
+    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "2", "--threads", "1").stdout
     assert "(pusht, step 2)" in out and "RMF-x1" in out
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
-    assert len(results[0]["per_episode"]) == 2 and results[0]["coverage"] == pytest.approx(100 * np.mean(results[0]["per_episode"]))
+    scores = results[0]["per_episode"]
+    assert len(scores) == 2 and results[0]["coverage"] == pytest.approx(100 * np.mean(scores))

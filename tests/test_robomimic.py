@@ -1,9 +1,6 @@
 """envs/robomimic.py and envs/robomimic_expert.py: the Euclidean reductions of RFMP, RMFP and DP on the tasks' action
 manifolds, the hdf5 loader on robomimic's layout, the robosuite wrapper, the Transport expert, training and rollouts."""
 import json
-import pathlib
-import subprocess
-import sys
 import types
 
 import h5py
@@ -19,10 +16,9 @@ import rmfp
 from envs import robomimic
 from manifolds import Power
 from nets import ConditionalUnet1D
+from scripts import TINY, run
 
-ROOT = pathlib.Path(__file__).parent.parent
 F64 = torch.float64
-TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1"]
 OBJECT_DIM = {"toolhang": 44, "transport": 41}
 
 
@@ -270,11 +266,6 @@ def test_evaluate_runs_the_episodes_in_lock_step():
     assert shapes == [(2, 2, 53)] * 3 + [(1, 2, 53)] * 3  # ceil(20 / Ta) chunks per batch of episodes
 
 
-def run(script, *args):
-    result = subprocess.run([sys.executable, script, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    if result.returncode:
-        raise AssertionError(f"{script} {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
-    return result.stdout
 
 
 def test_table_script_trains_and_evaluates_on_transport(tmp_path):
@@ -283,7 +274,7 @@ def test_table_script_trains_and_evaluates_on_transport(tmp_path):
     robomimic.write_hdf5(data, synthetic_demos("transport", [20, 20]), robomimic.env_args("transport"),
                          {"expert_episodes": 2, "expert_successes": 2})
     out = run("benchmarks/robomimic_table.py", "--task", "transport", "--out", str(tmp_path / "table"), "--methods",
-              "rmfp-v", "--data", str(data), "--epochs", "1", "--episodes", "1", "--horizon", "8", "--", *TINY)
+              "rmfp-v", "--data", str(data), "--epochs", "1", "--episodes", "1", "--horizon", "8", "--", *TINY).stdout
     assert "Table V" in out and "RMF-v " in out and "(90.0)" in out and "(92.0)" in out and "Expert" in out
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     assert set(table["table"]) == {"rmfp-v"} and table["table"]["rmfp-v"] == [0.0] * 4 and table["expert"] == 100.0

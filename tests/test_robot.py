@@ -7,9 +7,7 @@ motors answer), so that 50 ms means 50 ms of the loop's own schedule whatever el
 threaded tests check the same code under real threads, with deadlines loose enough for a shared CI machine."""
 import itertools
 import json
-import pathlib
 import re
-import subprocess
 import sys
 import time
 import types
@@ -24,8 +22,8 @@ from robot import damiao, record  # noqa: E402
 from robot.cameras import FakeCamera, RealSense, UVC, Orbbec  # noqa: E402
 from robot.sim import SimArm  # noqa: E402
 from robot.yam import JOINT_LIMITS, ArmConfig, ArmHalted, UnsafeCommand, YAM  # noqa: E402
+from scripts import run
 
-ROOT = pathlib.Path(__file__).parent.parent
 RATE = 250.0
 _names = itertools.count()
 
@@ -454,12 +452,6 @@ TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "-
         "--batch-size", "8", "--ema-decay", "0.5"]
 
 
-def run(*command, check=True, **options):
-    result = subprocess.run([sys.executable, *command], cwd=ROOT, capture_output=True, text=True, timeout=300,
-                            **options)
-    if check and result.returncode:
-        raise AssertionError(f"{' '.join(command)} failed:\n{result.stdout}\n{result.stderr}")
-    return result
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,6 @@
 """train.py and eval.py as their users run them, on a tiny budget; checkpoints, resume and bad files."""
 import json
 import os
-import pathlib
 import signal
 import subprocess
 import sys
@@ -14,17 +13,12 @@ import torch
 import cli
 import policy
 import train
+from scripts import ROOT, run
 
-ROOT = pathlib.Path(__file__).parent.parent
 TINY = ["--task", "lasa", "--shape", "CShape", "--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4",
         "--batch-size", "64", "--warmup-steps", "5", "--threads", "1"]
 
 
-def run(script, *args, check=True):
-    result = subprocess.run([sys.executable, script, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    if check and result.returncode:
-        raise AssertionError(f"{script} {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}")
-    return result
 
 
 def test_train_then_eval_produce_checkpoint_json_and_png(tmp_path):

@@ -1,0 +1,18 @@
+"""The project's scripts as their users run them, for the tests: `python SCRIPT ARGS` in the repository root."""
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).parent.parent
+TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1"]
+"""train.py options for a network small enough for a test's few steps, on one torch thread"""
+
+
+def run(*command, check=True, **options):
+    """The finished `python *command` (a script and its arguments, or -m MODULE ...) in the repository root;
+    with check, a failure raises with both output streams."""
+    result = subprocess.run([sys.executable, *command], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                            **options)
+    if check and result.returncode:
+        raise AssertionError(f"{' '.join(command)} failed:\n{result.stdout}\n{result.stderr}")
+    return result
