@@ -231,6 +231,15 @@ def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos):
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     assert set(table["table"]) == {"rfmp-hemi"} and len(table["table"]["rfmp-hemi"]) == 1
     assert table["steps"] == {"rfmp-hemi": 2}
+    # asked for another NFE, the trained run is evaluated again, not retrained
+    ckpt = tmp_path / "table" / "rfmp-hemi-seed0" / "ckpt.pt"
+    written = ckpt.stat().st_mtime_ns
+    run("benchmarks/kitchen_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
+        "--data", str(demos[0]), "--epochs", "1", "--episodes", "1", "--expert-episodes", "0", "--nfe", "1", "2",
+        "--", *TINY, "--max-steps", "2")
+    table = json.loads((tmp_path / "table" / "table.json").read_text())
+    assert len(table["table"]["rfmp-hemi"]) == 2 and ckpt.stat().st_mtime_ns == written
+    assert table["times"]["rfmp-hemi"]["eval_options"] == ["--nfe", "1", "2", "--episodes", "1"]
 
 
 def test_eval_picks_the_newest_checkpoint_of_the_task(tmp_path, monkeypatch):
