@@ -9,7 +9,8 @@ checkpoint), the flow methods (rfmp, rmfp-v, rmfp-x1) once per prior on S^3 (-un
 diffusion ones once (they draw from their forward process's terminal law), evaluates every run with
 eval.py on the evaluation episodes and prints the table beside the paper's numbers, with the mean number
 of subtasks completed and the expert's own success rate on the same episodes as the ceiling. Runs go to
---jobs parallel processes of one torch thread each (default 1). Writes table.json to the output folder.
+--jobs parallel processes of one torch thread each (default 1). Writes table.json and nfe_sweep.png (success
+and subtasks against NFE, the paper's dashed) to the output folder.
 """
 import concurrent.futures
 import dataclasses
@@ -99,6 +100,29 @@ def format_table(table, subtasks, nfes, ceiling):
     return "\n".join(lines)
 
 
+def plot(table, subtasks, nfes, ceiling, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for run, row in table.items():
+        line, = axes[0].plot(nfes, row, marker="o", label=paper_name(run), linestyle=":" if run.endswith("-uni") else "-")
+        if run in PAPER:
+            paper = dict(zip((1, 2, 5, 10), PAPER[run]))
+            axes[0].plot(nfes, [paper.get(n, np.nan) for n in nfes], linestyle="--", color=line.get_color(), alpha=0.5)
+        axes[1].plot(nfes, subtasks[run], marker="o", color=line.get_color(), linestyle=line.get_linestyle())
+    for ax, value, name in ((axes[0], ceiling[0], "success rate (%)"), (axes[1], ceiling[1], "mean subtasks done")):
+        ax.axhline(value, color="k", linewidth=0.8, alpha=0.6)
+        ax.set_xscale("log"), ax.set_xticks(nfes, [str(n) for n in nfes])
+        ax.set_xlabel("NFE"), ax.set_ylabel(name), ax.grid(alpha=0.3)
+    axes[1].axhline(kitchen.SUCCESS_SUBTASKS, color="r", linewidth=0.8, alpha=0.4)
+    axes[0].legend(title="ours; paper dashed; expert black", fontsize=7, title_fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     split = argv.index("--") if "--" in argv else len(argv)
@@ -138,7 +162,8 @@ def main(argv=None):
                                                 "nfe": args.nfe, "table": table, "subtasks": subtasks,
                                                 "paper": PAPER, "expert": ceiling, "steps": steps,
                                                 "times": times}, indent=2))
-    print(f"written: {out / 'table.json'}")
+    plot(table, subtasks, args.nfe, ceiling, out / "nfe_sweep.png")
+    print(f"written: {out / 'table.json'}, {out / 'nfe_sweep.png'}")
 
 
 if __name__ == "__main__":

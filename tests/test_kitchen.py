@@ -231,6 +231,7 @@ def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos):
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     assert set(table["table"]) == {"rfmp-hemi"} and len(table["table"]["rfmp-hemi"]) == 1
     assert table["steps"] == {"rfmp-hemi": 2}
+    assert (tmp_path / "table" / "nfe_sweep.png").read_bytes()[:4] == b"\x89PNG"
     # asked for another NFE, the trained run is evaluated again, not retrained
     ckpt = tmp_path / "table" / "rfmp-hemi-seed0" / "ckpt.pt"
     written = ckpt.stat().st_mtime_ns
