@@ -86,8 +86,8 @@ class Args:
     """decay of the exponential moving average of the weights (warmed up as (1 + k) / (10 + k))"""
     lambda_anchor: float = 1.0
     """weight of L_anchor, Eq. (12)"""
-    lambda_semi: float = 5.0
-    """weight of L_semi, Eq. (12); 5 on spherical LASA"""
+    lambda_semi: float = -1.0
+    """weight of L_semi, Eq. (12) (-1: the task's LAMBDA_SEMI, the paper's: 5 on spherical LASA, 1 elsewhere)"""
     prior: str = "hemi"
     """prior on spherical factors: hemi (uniform on the hemisphere of the Frechet mean), uni, or wrapped"""
     prior_scale: float = 1.0
@@ -170,6 +170,8 @@ def main(argv=None):
     task = envs.load(args.task)
     if not args.epochs:
         args = dataclasses.replace(args, epochs=task.EPOCHS)
+    if args.lambda_semi < 0:
+        args = dataclasses.replace(args, lambda_semi=getattr(task, "LAMBDA_SEMI", 1.0))
     obs, chunks = task.training_data(args)  # (N, To, o) or {"state": (N, To, o), camera: (N, To, H, W, 3)}, (N, Tp, D)
     obs, chunks = as_observation(obs), torch.as_tensor(chunks, dtype=torch.float32)
     state_obs = obs["state"] if isinstance(obs, dict) else obs

@@ -216,6 +216,7 @@ def test_train_then_eval_on_kitchen(tmp_path, demos):
     checkpoint = torch.load(tmp_path / "ckpt.pt", weights_only=True)
     assert checkpoint["manifold"] == "Product(Euclidean(3), Sphere(3), Euclidean(2))"
     assert checkpoint["prior"]["sphere"] == "uni"
+    assert checkpoint["config"]["lambda_semi"] == 1.0  # the paper's weight of L_semi off spherical LASA
     out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "1", "--threads", "1").stdout
     assert "(kitchen, step 3)" in out and "RMF-x1" in out and "NFE 1" in out
     results = json.loads((tmp_path / "eval.json").read_text())["results"]

@@ -27,6 +27,7 @@ def test_train_then_eval_produce_checkpoint_json_and_png(tmp_path):
     assert ckpt.is_file() and not list(tmp_path.glob("*.tmp"))
     state = policy.load_checkpoint(ckpt)
     assert state["step"] == 6 and state["config"]["method"] == "rmfp-v" and state["manifold"] == "Sphere(2)"
+    assert state["config"]["lambda_semi"] == 5.0  # the paper's weight of L_semi on spherical LASA
     out = run("eval.py", "--ckpt", str(ckpt), "--nfe", "1", "2", "--json", str(tmp_path / "s.json"),
               "--figure", str(tmp_path / "f.png")).stdout
     assert "RMF-v" in out and "NFE 2" in out
