@@ -72,7 +72,8 @@ class Arm:
         return self.controller.ref_pos.copy(), self.controller.ref_ori_mat.copy()
 
     def rotation(self, yaw):
-        return yaw_rotation(yaw) @ self.down
+        """The target rotation of the grip site: a yaw of the pointing-down hand, or a full rotation matrix."""
+        return np.asarray(yaw, float) if np.ndim(yaw) == 2 else yaw_rotation(yaw) @ self.down
 
     def closing_yaw(self, direction, reference=0.0):
         """The yaw (nearest to reference, modulo pi) at which the fingers close along a horizontal direction."""
@@ -106,6 +107,22 @@ class Arm:
     def hold(self, target, yaw, grip, steps):
         for _ in range(steps):
             yield self.action(target() if callable(target) else target, yaw, grip)
+
+    def carry(self, held, desired, grip, tolerance=0.005, max_steps=120, speed=1.0, angle=0.05, turn_step=0.5):
+        """Yield actions that bring a held object to a pose: held() and desired() give (position, rotation) of one
+        point of the object, now and wanted. Each step moves that point (by at most speed * 5 cm) and turns the
+        object about it (by at most turn_step radians), and the hand goes where that puts it, re-read from the
+        object's pose at every step, so that the loop closes on the object and corrects its slip in the fingers."""
+        for _ in range(max_steps):
+            (p, R), (p_goal, R_goal) = held(), desired() if callable(desired) else desired
+            turn = Rotation.from_matrix(R_goal @ R.T).as_rotvec()
+            if np.linalg.norm(p_goal - p) < tolerance and np.linalg.norm(turn) < angle:
+                return
+            turn = Rotation.from_rotvec(turn * min(1.0, turn_step / (np.linalg.norm(turn) + 1e-12))).as_matrix()
+            move = p_goal - p
+            move *= min(1.0, speed * POS_STEP / (np.linalg.norm(move) + 1e-12))
+            hand, hand_rotation = self.pose()
+            yield self.action(p + move + turn @ (hand - p), turn @ hand_rotation, grip, speed=3.0)
 
     def stay(self):
         if self.target is None:
@@ -239,12 +256,123 @@ def transport_script(env, rng):
     return [arm0, arm1], [robot0(), robot1()]
 
 
+SIDE = 0.0
+SIDE_T = 0.0
+HOOK_END = 155.0
+HAND_TURN = 0.5
+
+
 def toolhang_script(env, rng):
-    """Not written: Tool Hang needs the frame turned upright from where it lies and its 7.5 mm tip put into the
-    stand's 12 mm mount, then the wrench turned on edge so that its 21 mm ring slides onto the 7.5 mm hook, two
-    6-DoF insertions that top-down waypoints cannot do (see the README). Train on robomimic's tool_hang files."""
-    raise NotImplementedError("there is no scripted Tool Hang expert yet; pass --robomimic-data with robomimic's "
-                              "tool_hang hdf5 (e.g. ph/low_dim_v15.hdf5)")
+    """The arm's generator for ToolHang (see the module docstring)."""
+    th, arm = env.env, Arm(env, 0)
+    model, data = th.sim.model, th.sim.data
+    site = {name: model.site_name2id(name) for name in ("frame_tip_site", "frame_hang_site", "tool_hole1_center")}
+    frame_body = th.obj_body_id["frame"]
+    grip_offset = model.geom_pos[model.geom_name2id("frame_grip_frame")].copy()  # in the frame's body
+    up = np.array([0.0, 0.0, 1.0])
+    stage = env.stage = {"name": "start"}
+
+    def site_pose(name):
+        return data.site_xpos[site[name]].copy(), data.site_xmat[site[name]].reshape(3, 3).copy()
+
+    def frame_grip():
+        return data.xpos[frame_body] + data.xmat[frame_body].reshape(3, 3) @ grip_offset
+
+    hole = np.array([data.geom_xpos[model.geom_name2id(f"stand_wall{i}")] for i in range(4)]).mean(0)
+    hole[2] = data.site_xpos[model.site_name2id("stand_mount_site")][2]  # the top of the mount's walls
+    # the frame upright, its hook towards +x: its local x (from the hook towards the rod) along -x
+    d = np.array([-1.0, 0.0, 0.0])  # along the hook's bar, from its free end towards the rod
+    w = np.cross(up, d)
+    frame_up = np.stack([d, w, up], 1)
+
+    def frame_stage():
+        stage["name"] = "frame grasp"
+        R = data.xmat[frame_body].reshape(3, 3)
+        # fingers across the grip's axis (the frame's local z); once the frame is upright the hand points along w,
+        # its fingers closing along the bar. Turned flat first (the hand pointing down, its fingers along the bar)
+        # and then tipped upright about the bar's direction: the geodesic straight there swings the wrist into
+        # its limits
+        yaw = arm.closing_yaw(np.cross(up, R[:, 2])) + SIDE
+        yield from arm.move(lambda: frame_grip() + [0, 0, 0.08], yaw, OPEN, tolerance=0.01)
+        yield from arm.move(lambda: frame_grip() + [0, 0, 0.003], yaw, OPEN, tolerance=0.005)
+        yield from arm.hold(frame_grip() + [0, 0, 0.003], yaw, CLOSED, 12)
+        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, 1.15], yaw, CLOSED, tolerance=0.02)
+        stage["name"] = "frame turn"
+        hand = arm.pose()
+        upright = frame_up @ data.xmat[frame_body].reshape(3, 3).T @ hand[1]
+        flat = np.stack([upright[:, 0], np.cross([0.0, 0.0, -1.0], upright[:, 0]), [0.0, 0.0, -1.0]], 1)
+        yield from arm.move(hand[0], flat, CLOSED, tolerance=0.02, max_steps=40)
+        tip = lambda: site_pose("frame_tip_site")
+        yield from arm.carry(tip, (hole + [0, 0, 0.06], frame_up), CLOSED, tolerance=0.01, angle=0.05)
+        stage["name"] = "frame align"
+        yield from arm.carry(tip, (hole + [0, 0, 0.015], frame_up), CLOSED, tolerance=0.002, angle=0.02, speed=0.3)
+        stage["name"] = "frame insert"  # a few centimetres in; let go, and the frame slides down to the stand's base
+        yield from arm.carry(tip, (hole - [0, 0, 0.05], frame_up), CLOSED, tolerance=0.004, angle=0.05, speed=0.2,
+                             max_steps=40)
+        stage["name"] = "frame release"
+        hand = arm.pose()
+        yield from arm.hold(hand[0], hand[1], OPEN, 10)
+        yield from arm.move(hand[0] - 0.1 * hand[1][:, 2], hand[1], OPEN, tolerance=0.02)
+        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, 1.15], hand[1], OPEN, tolerance=0.03)
+        stage["name"] = "frame done"
+
+    tool_body = th.obj_body_id["tool"]
+    ring = lambda: site_pose("tool_hole1_center")
+    tool_grip = lambda: data.xpos[tool_body].copy()
+
+    def hook_pose(alpha):
+        """The tool's pose while its ring is hooked on: alpha 90 degrees, the ring lying flat around the hook, the
+        handle pointing away from the rod along the bar; 180, the ring hanging with its axis along the bar, the
+        handle down. In between it turns about the ring's edge B (opposite the handle), which rests on the bar."""
+        hang, _ = site_pose("frame_hang_site")
+        bar = data.site_xpos[model.site_name2id("frame_intersection_site")] - hang
+        along = bar / np.linalg.norm(bar)
+        side = np.cross(up, along)
+        side /= np.linalg.norm(side)
+        over = np.cross(along, side)
+        B = hang + 0.017 * along + 0.008 * over
+        axis = np.cos(alpha) * along + np.sin(alpha) * over
+        handle = -np.sin(alpha) * along + np.cos(alpha) * over
+        return B + 0.0129 * handle, np.stack([handle, np.cross(axis, handle), axis], 1)
+
+    def tool_stage():
+        yield from frame_stage()
+        stage["name"] = "tool grasp"
+        R = data.xmat[tool_body].reshape(3, 3)
+        yaw = arm.closing_yaw(np.cross(up, R[:, 0])) + SIDE_T
+        yield from arm.move(lambda: tool_grip() + [0, 0, 0.1], yaw, OPEN, tolerance=0.01)
+        yield from arm.move(lambda: tool_grip() + [0, 0, 0.004], yaw, OPEN, tolerance=0.005)
+        yield from arm.hold(tool_grip() + [0, 0, 0.004], yaw, CLOSED, 12)
+        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, 1.15], yaw, CLOSED, tolerance=0.02)
+        stage["name"] = "tool over hook"
+        above = lambda: (hook_pose(np.pi / 2)[0] + [0, 0, 0.04], hook_pose(np.pi / 2)[1])
+        yield from arm.carry(ring, above, CLOSED, tolerance=0.01, angle=0.05)
+        yield from arm.carry(ring, above, CLOSED, tolerance=0.002, angle=0.02, speed=0.3, max_steps=40)
+        stage["name"] = "tool onto hook"
+        yield from arm.carry(ring, lambda: hook_pose(np.pi / 2), CLOSED, tolerance=0.002, angle=0.02, speed=0.2,
+                             max_steps=40)
+        stage["name"] = "tool hooking"
+        # the tool pivots freely in the fingers about their closing axis, which is the axis of this turn: the hand
+        # carries the grip round B (3 degrees a step) and turns by only half as much, and B's contact with the bar
+        # turns the ring; once the ring's far edge is under the bar (150 degrees) the hand lets go
+        hand, grip, (B, R90) = arm.pose(), tool_grip(), hook_pose(np.pi / 2)
+        for alpha in np.linspace(np.pi / 2, np.radians(HOOK_END), 21)[1:]:
+            p, R = hook_pose(alpha)
+            turn = Rotation.from_matrix(R @ R90.T)
+            target = p - 0.0129 * R[:, 0] + turn.apply(grip - (B - 0.0129 * R90[:, 0]))  # the grip, round B
+            hand_turn = Rotation.from_rotvec(HAND_TURN * turn.as_rotvec()).as_matrix()
+            yield from arm.move(target + hand_turn @ (hand[0] - grip), hand_turn @ hand[1], CLOSED, tolerance=0.004,
+                                max_steps=4)
+        yield from arm.hold(arm.target[0], arm.target[1], CLOSED, 8)
+        stage["name"] = "tool release"
+        hand = arm.pose()
+        yield from arm.hold(hand[0], hand[1], OPEN, 10)
+        away = -(data.site_xpos[model.site_name2id("frame_intersection_site")] - site_pose("frame_hang_site")[0])
+        away = away * [1, 1, 0] / np.linalg.norm(away * [1, 1, 0])
+        yield from arm.move(hand[0] + 0.06 * away + [0, 0, 0.06], hand[1], OPEN, tolerance=0.02)
+        stage["name"] = "tool done"
+
+    return [arm], [tool_stage()]
 
 
 SCRIPTS = {"transport": transport_script, "toolhang": toolhang_script}
