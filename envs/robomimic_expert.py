@@ -259,6 +259,7 @@ def transport_script(env, rng):
 SIDE = 0.0
 SIDE_T = 0.0
 HOOK_END = 155.0
+TRANSIT = 1.25
 HAND_TURN = 0.5
 
 
@@ -313,7 +314,7 @@ def toolhang_script(env, rng):
         hand = arm.pose()
         yield from arm.hold(hand[0], hand[1], OPEN, 10)
         yield from arm.move(hand[0] - 0.1 * hand[1][:, 2], hand[1], OPEN, tolerance=0.02)
-        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, 1.15], hand[1], OPEN, tolerance=0.03)
+        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, TRANSIT], hand[1], OPEN, tolerance=0.03)
         stage["name"] = "frame done"
 
     tool_body = th.obj_body_id["tool"]
@@ -340,6 +341,7 @@ def toolhang_script(env, rng):
         stage["name"] = "tool grasp"
         R = data.xmat[tool_body].reshape(3, 3)
         yaw = arm.closing_yaw(np.cross(up, R[:, 0])) + SIDE_T
+        yield from arm.move(tool_grip() * [1, 1, 0] + [0, 0, TRANSIT], yaw, OPEN, tolerance=0.03)  # over the frame
         yield from arm.move(lambda: tool_grip() + [0, 0, 0.1], yaw, OPEN, tolerance=0.01)
         yield from arm.move(lambda: tool_grip() + [0, 0, 0.004], yaw, OPEN, tolerance=0.005)
         yield from arm.hold(tool_grip() + [0, 0, 0.004], yaw, CLOSED, 12)
@@ -348,6 +350,10 @@ def toolhang_script(env, rng):
         above = lambda: (hook_pose(np.pi / 2)[0] + [0, 0, 0.04], hook_pose(np.pi / 2)[1])
         yield from arm.carry(ring, above, CLOSED, tolerance=0.01, angle=0.05)
         yield from arm.carry(ring, above, CLOSED, tolerance=0.002, angle=0.02, speed=0.3, max_steps=40)
+        for _ in range(60):  # a frame that jammed on its way down to the stand's base usually frees itself
+            if th._check_frame_assembled():
+                break
+            yield arm.stay()
         stage["name"] = "tool onto hook"
         yield from arm.carry(ring, lambda: hook_pose(np.pi / 2), CLOSED, tolerance=0.002, angle=0.02, speed=0.2,
                              max_steps=40)
