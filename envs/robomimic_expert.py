@@ -256,22 +256,17 @@ def transport_script(env, rng):
     return [arm0, arm1], [robot0(), robot1()]
 
 
-SIDE = 0.0
-SIDE_T = 0.0
-HOOK_END = 155.0
-TRANSIT = 1.25
-HAND_TURN = 0.5
-
-
 def toolhang_script(env, rng):
-    """The arm's generator for ToolHang (see the module docstring)."""
+    """The arm's generator for ToolHang (see the module docstring): the frame into the stand, then the tool onto
+    the frame's hook. It draws nothing from rng: the scene's own randomness varies the demonstrations."""
     th, arm = env.env, Arm(env, 0)
     model, data = th.sim.model, th.sim.data
-    site = {name: model.site_name2id(name) for name in ("frame_tip_site", "frame_hang_site", "tool_hole1_center")}
-    frame_body = th.obj_body_id["frame"]
+    names = ("frame_tip_site", "frame_hang_site", "frame_intersection_site", "tool_hole1_center")
+    site = {name: model.site_name2id(name) for name in names}
+    frame_body, tool_body = th.obj_body_id["frame"], th.obj_body_id["tool"]
     grip_offset = model.geom_pos[model.geom_name2id("frame_grip_frame")].copy()  # in the frame's body
-    up = np.array([0.0, 0.0, 1.0])
-    stage = env.stage = {"name": "start"}
+    up, down = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0])
+    transit = 1.25  # the hand's height when it crosses over the standing frame
 
     def site_pose(name):
         return data.site_xpos[site[name]].copy(), data.site_xmat[site[name]].reshape(3, 3).copy()
@@ -281,72 +276,64 @@ def toolhang_script(env, rng):
 
     hole = np.array([data.geom_xpos[model.geom_name2id(f"stand_wall{i}")] for i in range(4)]).mean(0)
     hole[2] = data.site_xpos[model.site_name2id("stand_mount_site")][2]  # the top of the mount's walls
-    # the frame upright, its hook towards +x: its local x (from the hook towards the rod) along -x
-    d = np.array([-1.0, 0.0, 0.0])  # along the hook's bar, from its free end towards the rod
-    w = np.cross(up, d)
-    frame_up = np.stack([d, w, up], 1)
+    # the frame upright with its hook towards +x (away from the robot): its local x, from the hook to the rod,
+    # along -x; with the hook towards -x or +y the tool's turn onto the bar, or with it towards -y the frame's
+    # insertion, needs the hand close in front of the robot's base, where the elbow reaches its joint limit
+    bar = np.array([-1.0, 0.0, 0.0])
+    frame_up = np.stack([bar, np.cross(up, bar), up], 1)
 
     def frame_stage():
-        stage["name"] = "frame grasp"
         R = data.xmat[frame_body].reshape(3, 3)
-        # fingers across the grip's axis (the frame's local z); once the frame is upright the hand points along w,
-        # its fingers closing along the bar. Turned flat first (the hand pointing down, its fingers along the bar)
-        # and then tipped upright about the bar's direction: the geodesic straight there swings the wrist into
-        # its limits
-        yaw = arm.closing_yaw(np.cross(up, R[:, 2])) + SIDE
+        yaw = arm.closing_yaw(np.cross(up, R[:, 2]))  # fingers across the grip's axis (the frame's local z)
         yield from arm.move(lambda: frame_grip() + [0, 0, 0.08], yaw, OPEN, tolerance=0.01)
         yield from arm.move(lambda: frame_grip() + [0, 0, 0.003], yaw, OPEN, tolerance=0.005)
         yield from arm.hold(frame_grip() + [0, 0, 0.003], yaw, CLOSED, 12)
         yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, 1.15], yaw, CLOSED, tolerance=0.02)
-        stage["name"] = "frame turn"
+        # upright, the hand points along -y with its fingers closing along the bar: first turn the frame flat
+        # about the vertical (the hand pointing down, its fingers along the bar), then tip it up about the bar
+        # (the geodesic straight there swings the wrist into its limits)
         hand = arm.pose()
         upright = frame_up @ data.xmat[frame_body].reshape(3, 3).T @ hand[1]
-        flat = np.stack([upright[:, 0], np.cross([0.0, 0.0, -1.0], upright[:, 0]), [0.0, 0.0, -1.0]], 1)
+        flat = np.stack([upright[:, 0], np.cross(down, upright[:, 0]), down], 1)
         yield from arm.move(hand[0], flat, CLOSED, tolerance=0.02, max_steps=40)
         tip = lambda: site_pose("frame_tip_site")
         yield from arm.carry(tip, (hole + [0, 0, 0.06], frame_up), CLOSED, tolerance=0.01, angle=0.05)
-        stage["name"] = "frame align"
         yield from arm.carry(tip, (hole + [0, 0, 0.015], frame_up), CLOSED, tolerance=0.002, angle=0.02, speed=0.3)
-        stage["name"] = "frame insert"  # a few centimetres in; let go, and the frame slides down to the stand's base
+        # 5 cm in (held deeper, the rod jams in the mount); let go, and it slides down to the stand's base
         yield from arm.carry(tip, (hole - [0, 0, 0.05], frame_up), CLOSED, tolerance=0.004, angle=0.05, speed=0.2,
                              max_steps=40)
-        stage["name"] = "frame release"
         hand = arm.pose()
         yield from arm.hold(hand[0], hand[1], OPEN, 10)
-        yield from arm.move(hand[0] - 0.1 * hand[1][:, 2], hand[1], OPEN, tolerance=0.02)
-        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, TRANSIT], hand[1], OPEN, tolerance=0.03)
-        stage["name"] = "frame done"
+        yield from arm.move(hand[0] - 0.1 * hand[1][:, 2], hand[1], OPEN, tolerance=0.02)  # back off the rod
+        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, transit], hand[1], OPEN, tolerance=0.03)
 
-    tool_body = th.obj_body_id["tool"]
     ring = lambda: site_pose("tool_hole1_center")
     tool_grip = lambda: data.xpos[tool_body].copy()
 
     def hook_pose(alpha):
-        """The tool's pose while its ring is hooked on: alpha 90 degrees, the ring lying flat around the hook, the
-        handle pointing away from the rod along the bar; 180, the ring hanging with its axis along the bar, the
-        handle down. In between it turns about the ring's edge B (opposite the handle), which rests on the bar."""
+        """The pose of the ring (its centre and the tool's rotation) while it is hooked on: alpha 90 degrees, lying
+        flat around the hook, the handle pointing away from the rod along the bar; 180, hanging with its axis
+        along the bar and the handle down. In between it turns about its edge B, opposite the handle, which rests
+        on the bar 17 mm in from its end."""
         hang, _ = site_pose("frame_hang_site")
-        bar = data.site_xpos[model.site_name2id("frame_intersection_site")] - hang
-        along = bar / np.linalg.norm(bar)
+        along = data.site_xpos[site["frame_intersection_site"]] - hang
+        along /= np.linalg.norm(along)
         side = np.cross(up, along)
         side /= np.linalg.norm(side)
         over = np.cross(along, side)
         B = hang + 0.017 * along + 0.008 * over
         axis = np.cos(alpha) * along + np.sin(alpha) * over
         handle = -np.sin(alpha) * along + np.cos(alpha) * over
-        return B + 0.0129 * handle, np.stack([handle, np.cross(axis, handle), axis], 1)
+        return B + 0.0129 * handle, np.stack([handle, np.cross(axis, handle), axis], 1)  # 12.9 mm: the ring's radius
 
     def tool_stage():
-        yield from frame_stage()
-        stage["name"] = "tool grasp"
         R = data.xmat[tool_body].reshape(3, 3)
-        yaw = arm.closing_yaw(np.cross(up, R[:, 0])) + SIDE_T
-        yield from arm.move(tool_grip() * [1, 1, 0] + [0, 0, TRANSIT], yaw, OPEN, tolerance=0.03)  # over the frame
+        yaw = arm.closing_yaw(np.cross(up, R[:, 0]))  # fingers across the handle (the tool's local x)
+        yield from arm.move(tool_grip() * [1, 1, 0] + [0, 0, transit], yaw, OPEN, tolerance=0.03)
         yield from arm.move(lambda: tool_grip() + [0, 0, 0.1], yaw, OPEN, tolerance=0.01)
         yield from arm.move(lambda: tool_grip() + [0, 0, 0.004], yaw, OPEN, tolerance=0.005)
         yield from arm.hold(tool_grip() + [0, 0, 0.004], yaw, CLOSED, 12)
         yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, 1.15], yaw, CLOSED, tolerance=0.02)
-        stage["name"] = "tool over hook"
         above = lambda: (hook_pose(np.pi / 2)[0] + [0, 0, 0.04], hook_pose(np.pi / 2)[1])
         yield from arm.carry(ring, above, CLOSED, tolerance=0.01, angle=0.05)
         yield from arm.carry(ring, above, CLOSED, tolerance=0.002, angle=0.02, speed=0.3, max_steps=40)
@@ -354,31 +341,33 @@ def toolhang_script(env, rng):
             if th._check_frame_assembled():
                 break
             yield arm.stay()
-        stage["name"] = "tool onto hook"
         yield from arm.carry(ring, lambda: hook_pose(np.pi / 2), CLOSED, tolerance=0.002, angle=0.02, speed=0.2,
                              max_steps=40)
-        stage["name"] = "tool hooking"
-        # the tool pivots freely in the fingers about their closing axis, which is the axis of this turn: the hand
-        # carries the grip round B (3 degrees a step) and turns by only half as much, and B's contact with the bar
-        # turns the ring; once the ring's far edge is under the bar (150 degrees) the hand lets go
-        hand, grip, (B, R90) = arm.pose(), tool_grip(), hook_pose(np.pi / 2)
-        for alpha in np.linspace(np.pi / 2, np.radians(HOOK_END), 21)[1:]:
-            p, R = hook_pose(alpha)
+        # the tool pivots freely in the fingers about their closing axis, which is the axis of this turn: so rather
+        # than close the loop on the ring, the hand carries the grip round B (3.25 degrees a step) turning by half
+        # as much itself, and B's contact with the bar turns the ring; at 155 degrees the ring's far edge is under
+        # the bar, and the hand lets go
+        hand, grip, (centre, R90) = arm.pose(), tool_grip(), hook_pose(np.pi / 2)
+        pivot = centre - 0.0129 * R90[:, 0]
+        for alpha in np.linspace(np.pi / 2, np.radians(155.0), 21)[1:]:
+            centre, R = hook_pose(alpha)
             turn = Rotation.from_matrix(R @ R90.T)
-            target = p - 0.0129 * R[:, 0] + turn.apply(grip - (B - 0.0129 * R90[:, 0]))  # the grip, round B
-            hand_turn = Rotation.from_rotvec(HAND_TURN * turn.as_rotvec()).as_matrix()
+            target = centre - 0.0129 * R[:, 0] + turn.apply(grip - pivot)  # where the grip goes, round B
+            hand_turn = Rotation.from_rotvec(0.5 * turn.as_rotvec()).as_matrix()
             yield from arm.move(target + hand_turn @ (hand[0] - grip), hand_turn @ hand[1], CLOSED, tolerance=0.004,
                                 max_steps=4)
         yield from arm.hold(arm.target[0], arm.target[1], CLOSED, 8)
-        stage["name"] = "tool release"
         hand = arm.pose()
         yield from arm.hold(hand[0], hand[1], OPEN, 10)
-        away = -(data.site_xpos[model.site_name2id("frame_intersection_site")] - site_pose("frame_hang_site")[0])
+        away = site_pose("frame_hang_site")[0] - data.site_xpos[site["frame_intersection_site"]]
         away = away * [1, 1, 0] / np.linalg.norm(away * [1, 1, 0])
-        yield from arm.move(hand[0] + 0.06 * away + [0, 0, 0.06], hand[1], OPEN, tolerance=0.02)
-        stage["name"] = "tool done"
+        yield from arm.move(hand[0] + 0.06 * away + [0, 0, 0.06], hand[1], OPEN, tolerance=0.02)  # up, off the end
 
-    return [arm], [tool_stage()]
+    def script():
+        yield from frame_stage()
+        yield from tool_stage()
+
+    return [arm], [script()]
 
 
 SCRIPTS = {"transport": transport_script, "toolhang": toolhang_script}
