@@ -6,9 +6,11 @@ The robomimic human datasets cannot be downloaded here, so the experts read the 
 poses) and drive each arm through waypoints with the environment's own operational-space controller: at every step
 an arm asks for the pose delta to its current waypoint, the position part clipped to the controller's 5 cm and the
 rotation part (the axis-angle of R_target R_current^T) to its 0.5 rad, and the gripper command of the waypoint
-(-1 open, +1 closed). The gripper points down and turns about the vertical only (its yaw), so that its fingers close
-across the handle it grasps. A script is one Python generator per arm yielding actions; an arm whose generator
-has ended holds its pose. The arms meet through flags (the handover).
+(-1 open, +1 closed). A waypoint's rotation is either a yaw of the pointing-down hand, so that its fingers close
+across the handle it grasps (Transport), or a full rotation matrix (Tool Hang); `Arm.carry` brings a held object
+to a pose by moving the hand to desired * held^-1 * hand, re-read from the object's pose at every step. A script
+is one Python generator per arm yielding actions; an arm whose generator has ended holds its pose. The arms meet
+through flags (the handover).
 
 Transport (both arms, 14-D): robot1 (the far table) picks the trash cube out of the target bin and drops it in the
 trash bin (again, up to three times, while the cube is not touching the trash bin's floor), then waits at the
@@ -23,13 +25,25 @@ middle when the heavy head is on robot0's side, so that it does not carry the ha
 go and backs off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it.
 Measured (`python envs/robomimic_expert.py --task transport --episodes 20 --seed S`): 20 of 20 on seeds 0 to 19,
 which it was tuned on, 19 of 20 on the unseen evaluation seeds 100000 to 100019 and 20 of 20 on 100020 to
-100039 (see the README). Tool Hang:
-no expert yet (see `toolhang_script`).
+100039 (see the README).
+
+Tool Hang (one arm, 7-D): the arm grasps the frame's grip from above, lifts it, turns it flat about the vertical
+and tips it upright (the hand then points along -y, the hook towards +x), carries the frame's tip over the
+stand's mount hole, closing the loop on the tip's pose, lowers it 5 cm in and lets go, and the frame slides down
+to the stand's base. It crosses over the frame high, grasps the tool's grip from above, carries the ring flat over
+the hook, waits there (up to 3 s) for a frame that jammed on its way down, and lowers the ring around the hook
+with its near edge B resting on the bar; then it carries the grip round B, from 90 to 155 degrees in 20 steps,
+turning the hand by half as much (the tool pivots in the fingers about this very axis, and B's contact with the
+bar turns the ring), so that the ring's far edge swings down past the end of the bar and under it, and lets go:
+the tool falls onto the bar and hangs. Measured (`--task toolhang --episodes 20 --seed S`): 20 of 20 on seeds 0
+to 19, which it was tuned on, and 18 of 20 on the unseen evaluation seeds 100000 to 100019 (see the
+README).
 
 Demonstrations follow robomimic: at each step the observation before the step, the action, reward, done (1 at
 success) and the flattened MuJoCo state; an episode ends 10 steps after the task first succeeds, or at 700
-steps. Episode e starts from RobomimicEnv.reset(seed + e); each draws a small style from its seed (the lift
-height, where the lid goes down, the handover height), so demonstrations of one scene differ. Written atomically
+steps. Episode e starts from RobomimicEnv.reset(seed + e); a Transport episode draws a small style from its
+seed (the lift height, where the lid goes down, the handover height), so demonstrations of one scene differ (the
+Tool Hang script draws nothing: its scenes differ already). Written atomically
 in robomimic's hdf5 layout, with only the successful episodes unless --keep-failures.
 
 Exports: Arm, transport_script, toolhang_script, expert_episode, generate, Args, main.
@@ -258,7 +272,11 @@ def transport_script(env, rng):
 
 def toolhang_script(env, rng):
     """The arm's generator for ToolHang (see the module docstring): the frame into the stand, then the tool onto
-    the frame's hook. It draws nothing from rng: the scene's own randomness varies the demonstrations."""
+    the frame's hook. It draws nothing from rng: the scene's own randomness varies the demonstrations.
+    Measured: 20 of 20 on seeds 0 to 19 (tuned on), 18 of 20 on the unseen 100000 to 100019. The two failures,
+    traced afterwards and not fixed: on 100005 the frame jammed 9 cm above the stand's base and did not free itself
+    in the 3 s wait, so the ring went onto a hook that was not where the frame ends up; on 100004 the frame was
+    in place but the ring's far edge caught at the end of the bar instead of swinging under it."""
     th, arm = env.env, Arm(env, 0)
     model, data = th.sim.model, th.sim.data
     names = ("frame_tip_site", "frame_hang_site", "frame_intersection_site", "tool_hole1_center")

@@ -1,5 +1,6 @@
 """envs/robomimic.py and envs/robomimic_expert.py: the Euclidean reductions of RFMP, RMFP and DP on the tasks' action
-manifolds, the hdf5 loader on robomimic's layout, the robosuite wrapper, the Transport expert, training and rollouts."""
+manifolds, the hdf5 loader on robomimic's layout, the robosuite wrapper, the Transport and Tool Hang experts, training
+and rollouts."""
 import json
 import types
 
@@ -250,6 +251,30 @@ def test_transport_expert_succeeds_on_seed_0_and_its_states_restore_the_scene(tr
         sim.set_state_from_flattened(demo["states"][k])
         sim.forward()
         np.testing.assert_allclose(transport_env.env.transport.payload_pos, episode["obs"]["object"][k, :3], atol=1e-4)
+
+
+def test_tool_hang_expert_hangs_the_tool_on_seed_0():
+    from envs.robomimic_expert import expert_episode
+
+    demo, success = expert_episode("toolhang", 0)  # about 450 steps, 10 to 20 s
+    n = len(demo["actions"])
+    assert success and n < robomimic.HORIZON and demo["dones"][-1] == 1 and demo["dones"][:-11].sum() == 0
+    assert np.abs(demo["actions"]).max() <= 1 and demo["actions"].shape == (n, 7)
+
+
+def test_arm_takes_a_full_rotation_target_and_keeps_its_yaw_targets():
+    from envs.robomimic_expert import Arm, yaw_rotation
+
+    env = robomimic.RobomimicEnv("toolhang")
+    env.reset(seed=0)
+    arm = Arm(env, 0)
+    target = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # pointing along +x
+    np.testing.assert_allclose(arm.rotation(target), target)
+    np.testing.assert_allclose(arm.rotation(0.3), yaw_rotation(0.3) @ arm.down)
+    position, rotation = arm.pose()
+    action = arm.action(position, rotation, 1.0)
+    np.testing.assert_allclose(action[:6], 0.0, atol=1e-9)  # already there: no motion, only the gripper
+    assert action[6] == 1.0
 
 
 def test_evaluate_runs_the_episodes_in_lock_step():
