@@ -123,10 +123,11 @@ class Arm:
             yield self.action(target() if callable(target) else target, yaw, grip)
 
     def carry(self, held, desired, grip, tolerance=0.005, max_steps=120, speed=1.0, angle=0.05, turn_step=0.5):
-        """Yield actions that bring a held object to a pose: held() and desired (or desired()) give the position and
-        rotation of one point of the object, now and wanted. Each step moves that point (by at most speed * 5 cm) and turns the
-        object about it (by at most turn_step radians), and the hand goes where that puts it, re-read from the
-        object's pose at every step, so that the loop closes on the object and corrects its slip in the fingers."""
+        """Yield actions that bring a held object to a pose: held() and desired (or desired()) give the position
+        and rotation of one point of the object, now and wanted. Each step moves that point (by at most speed * 5 cm)
+        and turns the object about it (by at most turn_step radians), and the hand goes where that puts it, re-read
+        from the object's pose at every step, so that the loop closes on the object and corrects its slip in the
+        fingers."""
         for _ in range(max_steps):
             (p, R), (p_goal, R_goal) = held(), desired() if callable(desired) else desired
             turn = Rotation.from_matrix(R_goal @ R.T).as_rotvec()
