@@ -36,8 +36,8 @@ with its near edge B resting on the bar; then it carries the grip round B, from 
 turning the hand by half as much (the tool pivots in the fingers about this very axis, and B's contact with the
 bar turns the ring), so that the ring's far edge swings down past the end of the bar and under it, and lets go:
 the tool falls onto the bar and hangs. Measured (`--task toolhang --episodes 20 --seed S`): 20 of 20 on seeds 0
-to 19, which it was tuned on, and 18 of 20 on the unseen evaluation seeds 100000 to 100019 (see the
-README).
+to 19, which it was tuned on, and 18 of 20 on the unseen evaluation seeds 100000 to 100019 and 19 of 20 on
+100020 to 100039 (see the README).
 
 Demonstrations follow robomimic: at each step the observation before the step, the action, reward, done (1 at
 success) and the flattened MuJoCo state; an episode ends 10 steps after the task first succeeds, or at 700
@@ -274,10 +274,11 @@ def transport_script(env, rng):
 def toolhang_script(env, rng):
     """The arm's generator for ToolHang (see the module docstring): the frame into the stand, then the tool onto
     the frame's hook. It draws nothing from rng: the scene's own randomness varies the demonstrations.
-    Measured: 20 of 20 on seeds 0 to 19 (tuned on), 18 of 20 on the unseen 100000 to 100019. The two failures,
-    traced afterwards and not fixed: on 100005 the frame jammed 9 cm above the stand's base and did not free itself
-    in the 3 s wait, so the ring went onto a hook that was not where the frame ends up; on 100004 the frame was
-    in place but the ring's far edge caught at the end of the bar instead of swinging under it."""
+    Measured: 20 of 20 on seeds 0 to 19 (tuned on), 18 of 20 on the unseen 100000 to 100019, 19 of 20 on 100020
+    to 100039, 49 of 50 on 0 to 49. The failures, traced afterwards and not fixed, are of two kinds: the frame
+    jammed high in the mount and did not free itself in the 3 s wait, so the ring went onto a hook that was not
+    where the frame ends up (100005, 100024); or the frame was in place but the ring's far edge caught at the end
+    of the bar instead of swinging under it (100004, 43)."""
     th, arm = env.env, Arm(env, 0)
     model, data = th.sim.model, th.sim.data
     names = ("frame_tip_site", "frame_hang_site", "frame_intersection_site", "tool_hole1_center")
