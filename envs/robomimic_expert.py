@@ -6,9 +6,11 @@ The robomimic human datasets cannot be downloaded here, so the experts read the 
 poses) and drive each arm through waypoints with the environment's own operational-space controller: at every step
 an arm asks for the pose delta to its current waypoint, the position part clipped to the controller's 5 cm and the
 rotation part (the axis-angle of R_target R_current^T) to its 0.5 rad, and the gripper command of the waypoint
-(-1 open, +1 closed). The gripper points down and turns about the vertical only (its yaw), so that its fingers close
-across the handle it grasps. A script is one Python generator per arm yielding actions; an arm whose generator
-has ended holds its pose. The arms meet through flags (the handover).
+(-1 open, +1 closed). A waypoint's rotation is either a yaw of the pointing-down hand, so that its fingers close
+across the handle it grasps (Transport), or a full rotation matrix (Tool Hang); `Arm.carry` brings a held object
+to a pose by moving the hand to desired * held^-1 * hand, re-read from the object's pose at every step. A script
+is one Python generator per arm yielding actions; an arm whose generator has ended holds its pose. The arms meet
+through flags (the handover).
 
 Transport (both arms, 14-D): robot1 (the far table) picks the trash cube out of the target bin and drops it in the
 trash bin (again, up to three times, while the cube is not touching the trash bin's floor), then waits at the
@@ -23,13 +25,25 @@ middle when the heavy head is on robot0's side, so that it does not carry the ha
 go and backs off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it.
 Measured (`python envs/robomimic_expert.py --task transport --episodes 20 --seed S`): 20 of 20 on seeds 0 to 19,
 which it was tuned on, 19 of 20 on the unseen evaluation seeds 100000 to 100019 and 20 of 20 on 100020 to
-100039 (see the README). Tool Hang:
-no expert yet (see `toolhang_script`).
+100039 (see the README).
+
+Tool Hang (one arm, 7-D): the arm grasps the frame's grip from above, lifts it, turns it flat about the vertical
+and tips it upright (the hand then points along -y, the hook towards +x), carries the frame's tip over the
+stand's mount hole, closing the loop on the tip's pose, lowers it 5 cm in and lets go, and the frame slides down
+to the stand's base. It crosses over the frame high, grasps the tool's grip from above, carries the ring flat over
+the hook, waits there (up to 3 s) for a frame that jammed on its way down, and lowers the ring around the hook
+with its near edge B resting on the bar; then it carries the grip round B, from 90 to 155 degrees in 20 steps,
+turning the hand by half as much (the tool pivots in the fingers about this very axis, and B's contact with the
+bar turns the ring), so that the ring's far edge swings down past the end of the bar and under it, and lets go:
+the tool falls onto the bar and hangs. Measured (`--task toolhang --episodes 20 --seed S`): 20 of 20 on seeds 0
+to 19, which it was tuned on, and 18 of 20 on the unseen evaluation seeds 100000 to 100019 and 19 of 20 on
+100020 to 100039 (see the README).
 
 Demonstrations follow robomimic: at each step the observation before the step, the action, reward, done (1 at
 success) and the flattened MuJoCo state; an episode ends 10 steps after the task first succeeds, or at 700
-steps. Episode e starts from RobomimicEnv.reset(seed + e); each draws a small style from its seed (the lift
-height, where the lid goes down, the handover height), so demonstrations of one scene differ. Written atomically
+steps. Episode e starts from RobomimicEnv.reset(seed + e); a Transport episode draws a small style from its
+seed (the lift height, where the lid goes down, the handover height), so demonstrations of one scene differ (the
+Tool Hang script draws nothing: its scenes differ already). Written atomically
 in robomimic's hdf5 layout, with only the successful episodes unless --keep-failures.
 
 Exports: Arm, transport_script, toolhang_script, expert_episode, generate, Args, main.
@@ -72,7 +86,8 @@ class Arm:
         return self.controller.ref_pos.copy(), self.controller.ref_ori_mat.copy()
 
     def rotation(self, yaw):
-        return yaw_rotation(yaw) @ self.down
+        """The target rotation of the grip site: a yaw of the pointing-down hand, or a full rotation matrix."""
+        return np.asarray(yaw, float) if np.ndim(yaw) == 2 else yaw_rotation(yaw) @ self.down
 
     def closing_yaw(self, direction, reference=0.0):
         """The yaw (nearest to reference, modulo pi) at which the fingers close along a horizontal direction."""
@@ -106,6 +121,23 @@ class Arm:
     def hold(self, target, yaw, grip, steps):
         for _ in range(steps):
             yield self.action(target() if callable(target) else target, yaw, grip)
+
+    def carry(self, held, desired, grip, tolerance=0.005, max_steps=120, speed=1.0, angle=0.05, turn_step=0.5):
+        """Yield actions that bring a held object to a pose: held() and desired (or desired()) give the position
+        and rotation of one point of the object, now and wanted. Each step moves that point (by at most speed * 5 cm)
+        and turns the object about it (by at most turn_step radians), and the hand goes where that puts it, re-read
+        from the object's pose at every step, so that the loop closes on the object and corrects its slip in the
+        fingers."""
+        for _ in range(max_steps):
+            (p, R), (p_goal, R_goal) = held(), desired() if callable(desired) else desired
+            turn = Rotation.from_matrix(R_goal @ R.T).as_rotvec()
+            if np.linalg.norm(p_goal - p) < tolerance and np.linalg.norm(turn) < angle:
+                return
+            turn = Rotation.from_rotvec(turn * min(1.0, turn_step / (np.linalg.norm(turn) + 1e-12))).as_matrix()
+            move = p_goal - p
+            move *= min(1.0, speed * POS_STEP / (np.linalg.norm(move) + 1e-12))
+            hand, hand_rotation = self.pose()
+            yield self.action(p + move + turn @ (hand - p), turn @ hand_rotation, grip, speed=3.0)
 
     def stay(self):
         if self.target is None:
@@ -240,11 +272,122 @@ def transport_script(env, rng):
 
 
 def toolhang_script(env, rng):
-    """Not written: Tool Hang needs the frame turned upright from where it lies and its 7.5 mm tip put into the
-    stand's 12 mm mount, then the wrench turned on edge so that its 21 mm ring slides onto the 7.5 mm hook, two
-    6-DoF insertions that top-down waypoints cannot do (see the README). Train on robomimic's tool_hang files."""
-    raise NotImplementedError("there is no scripted Tool Hang expert yet; pass --robomimic-data with robomimic's "
-                              "tool_hang hdf5 (e.g. ph/low_dim_v15.hdf5)")
+    """The arm's generator for ToolHang (see the module docstring): the frame into the stand, then the tool onto
+    the frame's hook. It draws nothing from rng: the scene's own randomness varies the demonstrations.
+    Measured: 20 of 20 on seeds 0 to 19 (tuned on), 18 of 20 on the unseen 100000 to 100019, 19 of 20 on 100020
+    to 100039, 49 of 50 on 0 to 49. The failures, traced afterwards and not fixed, are of two kinds: the frame
+    jammed high in the mount and did not free itself in the 3 s wait, so the ring went onto a hook that was not
+    where the frame ends up (100005, 100024); or the frame was in place but the ring's far edge caught at the end
+    of the bar instead of swinging under it (100004, 43)."""
+    th, arm = env.env, Arm(env, 0)
+    model, data = th.sim.model, th.sim.data
+    names = ("frame_tip_site", "frame_hang_site", "frame_intersection_site", "tool_hole1_center")
+    site = {name: model.site_name2id(name) for name in names}
+    frame_body, tool_body = th.obj_body_id["frame"], th.obj_body_id["tool"]
+    grip_offset = model.geom_pos[model.geom_name2id("frame_grip_frame")].copy()  # in the frame's body
+    up, down = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0])
+    transit = 1.25  # the hand's height when it crosses over the standing frame
+
+    def site_pose(name):
+        return data.site_xpos[site[name]].copy(), data.site_xmat[site[name]].reshape(3, 3).copy()
+
+    def frame_grip():
+        return data.xpos[frame_body] + data.xmat[frame_body].reshape(3, 3) @ grip_offset
+
+    hole = np.array([data.geom_xpos[model.geom_name2id(f"stand_wall{i}")] for i in range(4)]).mean(0)
+    hole[2] = data.site_xpos[model.site_name2id("stand_mount_site")][2]  # the top of the mount's walls
+    # the frame upright with its hook towards +x (away from the robot): its local x, from the hook to the rod,
+    # along -x; with the hook towards -x or +y the tool's turn onto the bar, or with it towards -y the frame's
+    # insertion, needs the hand close in front of the robot's base, where the elbow reaches its joint limit
+    bar = np.array([-1.0, 0.0, 0.0])
+    frame_up = np.stack([bar, np.cross(up, bar), up], 1)
+
+    def frame_stage():
+        R = data.xmat[frame_body].reshape(3, 3)
+        yaw = arm.closing_yaw(np.cross(up, R[:, 2]))  # fingers across the grip's axis (the frame's local z)
+        yield from arm.move(lambda: frame_grip() + [0, 0, 0.08], yaw, OPEN, tolerance=0.01)
+        yield from arm.move(lambda: frame_grip() + [0, 0, 0.003], yaw, OPEN, tolerance=0.005)
+        yield from arm.hold(frame_grip() + [0, 0, 0.003], yaw, CLOSED, 12)
+        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, 1.15], yaw, CLOSED, tolerance=0.02)
+        # upright, the hand points along -y with its fingers closing along the bar: first turn the frame flat
+        # about the vertical (the hand pointing down, its fingers along the bar), then tip it up about the bar
+        # (the geodesic straight there swings the wrist into its limits)
+        hand = arm.pose()
+        upright = frame_up @ data.xmat[frame_body].reshape(3, 3).T @ hand[1]
+        flat = np.stack([upright[:, 0], np.cross(down, upright[:, 0]), down], 1)
+        yield from arm.move(hand[0], flat, CLOSED, tolerance=0.02, max_steps=40)
+        tip = lambda: site_pose("frame_tip_site")
+        yield from arm.carry(tip, (hole + [0, 0, 0.06], frame_up), CLOSED, tolerance=0.01, angle=0.05)
+        yield from arm.carry(tip, (hole + [0, 0, 0.015], frame_up), CLOSED, tolerance=0.002, angle=0.02, speed=0.3)
+        # 5 cm in (held deeper, the rod jams in the mount); let go, and it slides down to the stand's base
+        yield from arm.carry(tip, (hole - [0, 0, 0.05], frame_up), CLOSED, tolerance=0.004, angle=0.05, speed=0.2,
+                             max_steps=40)
+        hand = arm.pose()
+        yield from arm.hold(hand[0], hand[1], OPEN, 10)
+        yield from arm.move(hand[0] - 0.1 * hand[1][:, 2], hand[1], OPEN, tolerance=0.02)  # back off the rod
+        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, transit], hand[1], OPEN, tolerance=0.03)
+
+    ring = lambda: site_pose("tool_hole1_center")
+    tool_grip = lambda: data.xpos[tool_body].copy()
+
+    def hook_pose(alpha):
+        """The pose of the ring (its centre and the tool's rotation) while it is hooked on: alpha 90 degrees, lying
+        flat around the hook, the handle pointing away from the rod along the bar; 180, hanging with its axis
+        along the bar and the handle down. In between it turns about its edge B, opposite the handle, which rests
+        on the bar 17 mm in from its end."""
+        hang, _ = site_pose("frame_hang_site")
+        along = data.site_xpos[site["frame_intersection_site"]] - hang
+        along /= np.linalg.norm(along)
+        side = np.cross(up, along)
+        side /= np.linalg.norm(side)
+        over = np.cross(along, side)
+        B = hang + 0.017 * along + 0.008 * over
+        axis = np.cos(alpha) * along + np.sin(alpha) * over
+        handle = -np.sin(alpha) * along + np.cos(alpha) * over
+        return B + 0.0129 * handle, np.stack([handle, np.cross(axis, handle), axis], 1)  # 12.9 mm: the ring's radius
+
+    def tool_stage():
+        R = data.xmat[tool_body].reshape(3, 3)
+        yaw = arm.closing_yaw(np.cross(up, R[:, 0]))  # fingers across the handle (the tool's local x)
+        yield from arm.move(tool_grip() * [1, 1, 0] + [0, 0, transit], yaw, OPEN, tolerance=0.03)
+        yield from arm.move(lambda: tool_grip() + [0, 0, 0.1], yaw, OPEN, tolerance=0.01)
+        yield from arm.move(lambda: tool_grip() + [0, 0, 0.004], yaw, OPEN, tolerance=0.005)
+        yield from arm.hold(tool_grip() + [0, 0, 0.004], yaw, CLOSED, 12)
+        yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, 1.15], yaw, CLOSED, tolerance=0.02)
+        above = lambda: (hook_pose(np.pi / 2)[0] + [0, 0, 0.04], hook_pose(np.pi / 2)[1])
+        yield from arm.carry(ring, above, CLOSED, tolerance=0.01, angle=0.05)
+        yield from arm.carry(ring, above, CLOSED, tolerance=0.002, angle=0.02, speed=0.3, max_steps=40)
+        for _ in range(60):  # a frame that jammed on its way down to the stand's base usually frees itself
+            if th._check_frame_assembled():
+                break
+            yield arm.stay()
+        yield from arm.carry(ring, lambda: hook_pose(np.pi / 2), CLOSED, tolerance=0.002, angle=0.02, speed=0.2,
+                             max_steps=40)
+        # the tool pivots freely in the fingers about their closing axis, which is the axis of this turn: so rather
+        # than close the loop on the ring, the hand carries the grip round B (3.25 degrees a step) turning by half
+        # as much itself, and B's contact with the bar turns the ring; at 155 degrees the ring's far edge is under
+        # the bar, and the hand lets go
+        hand, grip, (centre, R90) = arm.pose(), tool_grip(), hook_pose(np.pi / 2)
+        pivot = centre - 0.0129 * R90[:, 0]
+        for alpha in np.linspace(np.pi / 2, np.radians(155.0), 21)[1:]:
+            centre, R = hook_pose(alpha)
+            turn = Rotation.from_matrix(R @ R90.T)
+            target = centre - 0.0129 * R[:, 0] + turn.apply(grip - pivot)  # where the grip goes, round B
+            hand_turn = Rotation.from_rotvec(0.5 * turn.as_rotvec()).as_matrix()
+            yield from arm.move(target + hand_turn @ (hand[0] - grip), hand_turn @ hand[1], CLOSED, tolerance=0.004,
+                                max_steps=4)
+        yield from arm.hold(arm.target[0], arm.target[1], CLOSED, 8)
+        hand = arm.pose()
+        yield from arm.hold(hand[0], hand[1], OPEN, 10)
+        away = site_pose("frame_hang_site")[0] - data.site_xpos[site["frame_intersection_site"]]
+        away = away * [1, 1, 0] / np.linalg.norm(away * [1, 1, 0])
+        yield from arm.move(hand[0] + 0.06 * away + [0, 0, 0.06], hand[1], OPEN, tolerance=0.02)  # up, off the end
+
+    def script():
+        yield from frame_stage()
+        yield from tool_stage()
+
+    return [arm], [script()]
 
 
 SCRIPTS = {"transport": transport_script, "toolhang": toolhang_script}
