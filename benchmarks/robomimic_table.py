@@ -8,7 +8,8 @@ takes robomimic's own hdf5 instead), trains dp, rfmp, rmfp-v and rmfp-x1 on them
 runs are kept, unfinished ones resume), evaluates every run with eval.py on the evaluation episodes (seeds
 100000 + i, 700 steps) and prints the table beside the paper's numbers, with the expert's success rate on its
 own recording as the ceiling. State observations (the paper's Transport row is from cameras and state; see the
-README). Runs go to --jobs parallel processes of one torch thread each. Writes table.json to the output folder.
+README). Below the table, the share of episodes that reached each stage of the task (envs/robomimic.py STAGES). Runs
+go to --jobs parallel processes of one torch thread each. Writes table.json to the output folder.
 """
 import concurrent.futures
 import dataclasses
@@ -83,6 +84,14 @@ def format_table(task, table, ceiling):
     return "\n".join(lines)
 
 
+def format_stages(table_stages):
+    """Per method and stage, the share (%) of episodes that reached it at NFE 1, 2, 5, 10 (runs evaluated before
+    stages were recorded have none)."""
+    lines = [f"  {PAPER_NAMES.get(m, m):<8} {name + ':':<22}" + " ".join(f"{v:5.1f}" for v in row)
+             for m, stages in table_stages.items() for name, row in stages.items()]
+    return "\n".join(["Stages reached (% of episodes) at NFE " + ", ".join(map(str, NFES)) + ":", *lines]) if lines else ""
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     split = argv.index("--") if "--" in argv else len(argv)
@@ -108,6 +117,8 @@ def main(argv=None):
             runs[method], times[method] = future.result()
             print(f"[{i}/{len(order)}] {method} done ({time.time() - start:.0f} s)", flush=True)
     table = {m: [r["success"] for r in runs[m]["results"]] for m in args.methods}
+    stages = {m: {name: [r["stages"][name] for r in runs[m]["results"]] for name in runs[m]["results"][0]["stages"]}
+              for m in args.methods if "stages" in runs[m]["results"][0]}
     ceiling = expert_ceiling(data)
     steps = {m: runs[m]["step"] for m in args.methods}
     horizon = args.horizon or robomimic.HORIZON
@@ -116,12 +127,14 @@ def main(argv=None):
           f"{horizon} steps, {epochs} epochs per run ({budgets}), seed {args.seed} ({time.time() - start:.0f} s); "
           "ours, paper's in brackets" + ("; the expert on its recording:" if ceiling is not None else ":") + "\n"
           + format_table(args.task, table, ceiling))
+    if stages:
+        print(format_stages(stages))
     for m in args.methods:
         if times[m]:
             print(f"  {PAPER_NAMES.get(m, m)}: train {times[m]['train_s']:.0f} s, eval {times[m]['eval_s']:.0f} s")
     (out / "table.json").write_text(json.dumps({"task": args.task, "epochs": epochs, "seed": args.seed,
                                                 "episodes": args.episodes, "horizon": horizon, "nfe": NFES,
-                                                "table": table, "paper": PAPER[args.task], "expert": ceiling,
+                                                "table": table, "stages": stages, "paper": PAPER[args.task], "expert": ceiling,
                                                 "steps": steps, "times": times}, indent=2))
     print(f"written: {out / 'table.json'}")
 

@@ -274,10 +274,18 @@ def _stack(history, cams):
     return {"state": state, **{k: np.stack([np.stack([h[k] for h in hist[-To:]]) for hist in history]) for k in cams}}
 
 
+STAGES = {  # task -> stage name -> test on the robosuite environment; an episode reaches a stage at any step
+    "toolhang": {"frame in stand": lambda env: env._check_frame_assembled()},
+    "transport": {"trash in trash bin": lambda env: env.transport.trash_in_trash_bin,
+                  "hammer in target bin": lambda env: env.transport.payload_in_target_bin},
+}
+
+
 def evaluate(policy, args):
     """Roll the policy out on args.episodes (default 50) episodes from seeds 100000 + i, args.batch (default 10)
     of them in lock step, at most 700 steps each: observe, ask for a chunk of Tp actions, execute its first Ta.
-    Returns the success rate (%), per-episode successes and steps. args.horizon caps the episodes (tests)."""
+    Returns the success rate (%), per-episode successes and steps, and the share (%) of episodes that reached
+    each of the task's STAGES at some step. args.horizon caps the episodes (tests)."""
     from tqdm import tqdm
 
     task, _, obs_type = _task_options(args)
@@ -286,6 +294,7 @@ def evaluate(policy, args):
     horizon = getattr(args, "horizon", 0) or HORIZON  # shorter only for tests and quick looks
     cams = camera_keys(task) if obs_type == "image" else []
     success, lengths = np.zeros(n, bool), np.zeros(n, int)
+    stages = {name: np.zeros(n, bool) for name in STAGES[task]}
     bar = tqdm(total=n * horizon, desc=f"{task} rollouts", unit="step", leave=False)
     for first in range(0, n, batch):
         ids = list(range(first, min(n, first + batch)))
@@ -303,6 +312,8 @@ def evaluate(policy, args):
                     history[j].append({"state": envs[j].state_vector(obs), **{k: obs[k] for k in cams}})
                     history[j] = history[j][-To:]
                     lengths[ids[j]] += 1
+                    for name, reached in STAGES[task].items():
+                        stages[name][ids[j]] |= bool(reached(envs[j].env))
                     bar.update()
                     if done or lengths[ids[j]] >= horizon:
                         success[ids[j]] = done
@@ -315,7 +326,7 @@ def evaluate(policy, args):
             env.env.close()
     bar.close()
     return {"success": float(100 * success.mean()), "per_episode": success.astype(int).tolist(),
-            "steps": lengths.tolist()}
+            "steps": lengths.tolist(), "stages": {name: float(100 * r.mean()) for name, r in stages.items()}}
 
 
 def table(name, results):

@@ -241,6 +241,7 @@ def test_transport_expert_succeeds_on_seed_0_and_its_states_restore_the_scene(tr
     n = len(demo["actions"])
     assert success and n < robomimic.HORIZON and demo["dones"][-1] == 1 and demo["dones"][:-11].sum() == 0
     assert np.abs(demo["actions"]).max() <= 1 and demo["actions"].shape == (n, 14)
+    assert all(reached(transport_env.env) for reached in robomimic.STAGES["transport"].values())  # both stages
     robomimic.write_hdf5(tmp_path / "expert.hdf5", [demo], robomimic.env_args("transport"))
     arguments, (episode,) = robomimic.load_hdf5(tmp_path / "expert.hdf5", robomimic.state_keys("transport"))
     assert arguments["env_name"] == "TwoArmTransport"
@@ -256,10 +257,15 @@ def test_transport_expert_succeeds_on_seed_0_and_its_states_restore_the_scene(tr
 def test_tool_hang_expert_hangs_the_tool_on_seed_0():
     from envs.robomimic_expert import expert_episode
 
-    demo, success = expert_episode("toolhang", 0)  # about 450 steps, 10 to 20 s
+    env = robomimic.RobomimicEnv("toolhang")
+    demo, success = expert_episode("toolhang", 0, env=env)  # about 450 steps, 10 to 20 s
     n = len(demo["actions"])
     assert success and n < robomimic.HORIZON and demo["dones"][-1] == 1 and demo["dones"][:-11].sum() == 0
     assert np.abs(demo["actions"]).max() <= 1 and demo["actions"].shape == (n, 7)
+    frame_in_stand = robomimic.STAGES["toolhang"]["frame in stand"]
+    assert frame_in_stand(env.env)  # the evaluation's stage: reached at the end, not at the start
+    env.reset(seed=0)
+    assert not frame_in_stand(env.env)
 
 
 def test_arm_takes_a_full_rotation_target_and_keeps_its_yaw_targets():
@@ -287,7 +293,8 @@ def test_evaluate_runs_the_episodes_in_lock_step():
         return chunk
 
     scores = robomimic.evaluate(still, types.SimpleNamespace(task="toolhang", episodes=3, batch=2, horizon=20))
-    assert scores == {"success": 0.0, "per_episode": [0, 0, 0], "steps": [20, 20, 20]}
+    assert scores == {"success": 0.0, "per_episode": [0, 0, 0], "steps": [20, 20, 20],
+                      "stages": {"frame in stand": 0.0}}
     assert shapes == [(2, 2, 53)] * 3 + [(1, 2, 53)] * 3  # ceil(20 / Ta) chunks per batch of episodes
 
 
@@ -303,6 +310,7 @@ def test_table_script_trains_and_evaluates_on_transport(tmp_path):
     assert "Table V" in out and "RMF-v " in out and "(90.0)" in out and "(92.0)" in out and "Expert" in out
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     assert set(table["table"]) == {"rmfp-v"} and table["table"]["rmfp-v"] == [0.0] * 4 and table["expert"] == 100.0
+    assert "Stages reached" in out and set(table["stages"]["rmfp-v"]) == {"trash in trash bin", "hammer in target bin"}
     scores = json.loads((tmp_path / "table" / "rmfp-v-seed0" / "eval.json").read_text())
     assert scores["step"] == 1 and scores["config"]["task"] == "transport"  # 40 windows: one batch, one step
     assert [r["nfe"] for r in scores["results"]] == [1, 2, 5, 10] and all(r["steps"] == [8] for r in scores["results"])
