@@ -330,6 +330,10 @@ def evaluate(policy, args):
 
 
 def table(name, results):
-    """One row in the layout of Tables IV and V: success rate (%) per NFE."""
+    """One row in the layout of Tables IV and V: success rate (%) per NFE; below it, the share (%) of episodes
+    that reached each stage."""
     head = "Method    " + "".join(f"| NFE {r['nfe']:<4}" for r in results)
-    return "\n".join([head, f"{name:<10}" + "".join(f"| {r['success']:<8.1f}" for r in results)])
+    rows = [f"{name:<10}" + "".join(f"| {r['success']:<8.1f}" for r in results)]
+    for stage in results[0].get("stages", {}):
+        rows.append(f"  {stage}: " + " ".join(f"{r['stages'][stage]:.1f}" for r in results))
+    return "\n".join([head, *rows])
