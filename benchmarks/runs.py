@@ -28,16 +28,16 @@ def train_and_eval(folder, train_options, eval_options, epochs):
     trained = scores.exists() and json.loads(scores.read_text())["config"]["epochs"] == epochs
     if trained and record.get("eval_options", eval_options) == eval_options:  # a record without options: kept
         return json.loads(scores.read_text()), record
-    train_cmd = [sys.executable, "train.py", *map(str, train_options), "--epochs", str(epochs), "--threads", "1",
-                 "--out", str(folder)]
-    if (folder / "ckpt.pt").exists():
-        train_cmd.append("--resume")
-    eval_cmd = [sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), *eval_options, "--threads", "1"]
+    commands = []
+    if not trained:
+        train_cmd = [sys.executable, "train.py", *map(str, train_options), "--epochs", str(epochs), "--threads", "1",
+                     "--out", str(folder)]
+        commands.append(("train_s", train_cmd + (["--resume"] if (folder / "ckpt.pt").exists() else [])))
+    commands.append(("eval_s", [sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), *eval_options,
+                                "--threads", "1"]))
     times = {"train_s": record["train_s"]} if trained and "train_s" in record else {}
     with open(folder / "log.txt", "a") as log:
-        for name, cmd in (("train_s", train_cmd), ("eval_s", eval_cmd)):
-            if name == "train_s" and trained:
-                continue
+        for name, cmd in commands:
             start = time.time()
             subprocess.run(cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
             times[name] = time.time() - start
