@@ -269,7 +269,7 @@ def test_tool_hang_expert_hangs_the_tool_on_seed_0():
 
 
 def test_arm_takes_a_full_rotation_target_and_keeps_its_yaw_targets():
-    from envs.robomimic_expert import Arm, yaw_rotation
+    from envs.robomimic_scripts import Arm, yaw_rotation
 
     env = robomimic.RobomimicEnv("toolhang")
     env.reset(seed=0)
