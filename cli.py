@@ -6,7 +6,9 @@
         '''passes over the demonstrations'''
 
 `parse(Args, argv)` accepts --epochs N. A field whose type is itself a dataclass contributes its own
-fields as flags of the same level. bool fields become --flag / --no-flag, tuple fields take several values.
+fields as flags of the same level. bool fields become --flag / --no-flag, tuple fields take several values;
+an `X | None` field defaulting to None takes an X, and None means what its docstring says (for example "the
+task's value").
 `run(main)` runs a script's main and turns bad input into one clear line instead of a traceback.
 """
 import argparse
@@ -15,6 +17,7 @@ import dataclasses
 import inspect
 import sys
 import textwrap
+import types
 import typing
 
 
@@ -28,10 +31,20 @@ def field_docs(cls):
     return docs
 
 
+def _optional(kind):
+    """X for an `X | None` (or Optional[X]) type, else None."""
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        rest = [a for a in typing.get_args(kind) if a is not type(None)]
+        if len(rest) == 1 and len(typing.get_args(kind)) == 2:
+            return rest[0]
+    return None
+
+
 def _add_fields(parser, cls):
     docs, hints = field_docs(cls), typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         kind, default = hints[f.name], f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        kind = _optional(kind) or kind
         if dataclasses.is_dataclass(kind):
             _add_fields(parser.add_argument_group(f.name), kind)
             continue
@@ -41,6 +54,8 @@ def _add_fields(parser, cls):
         elif typing.get_origin(kind) is tuple:
             parser.add_argument(flag, type=typing.get_args(kind)[0], nargs="+", default=default,
                                 metavar=f.name.upper(), help=f"{doc} (default: {' '.join(map(str, default))})")
+        elif default is None:
+            parser.add_argument(flag, type=kind, default=None, metavar=f.name.upper(), help=doc)
         else:
             parser.add_argument(flag, type=kind, default=default, metavar=f.name.upper(),
                                 help=f"{doc} (default: {default})")
@@ -50,7 +65,7 @@ def _build(cls, values):
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for f in dataclasses.fields(cls):
-        kind = hints[f.name]
+        kind = _optional(hints[f.name]) or hints[f.name]
         if dataclasses.is_dataclass(kind):
             kwargs[f.name] = _build(kind, values)
         else:

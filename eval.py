@@ -1,16 +1,15 @@
 """Evaluate a trained policy: python eval.py [--ckpt PATH | --task TASK] --nfe 1 [2 5 10] [--json PATH] [--figure PATH].
 
 Rebuilds the policy from the checkpoint alone (the newest runs/*/ckpt.pt by default), rolls it out on
-its task with each NFE budget, prints the scores in the layout of the paper's table for the task,
-writes them as JSON and saves a picture of the rollouts (for LASA the paper's Fig. 1; for Push-T
-frames of the first episode at each NFE, and a GIF of it at the last NFE beside the picture; none for
-Franka Kitchen).
+its task (envs/) with each NFE budget and the task options it was trained with, prints the scores in the
+layout of the paper's table for the task, writes them as JSON and saves the task's picture of the rollouts,
+where it has one (for LASA the paper's Fig. 1; for Push-T frames of the first episode at each NFE, and a
+GIF of it at the last NFE beside the picture).
 """
 import dataclasses
 import json
 import pathlib
 import time
-import types
 
 import numpy as np
 import torch
@@ -37,12 +36,12 @@ class Args:
     """seed of the prior samples drawn during the rollouts"""
     raw: bool = False
     """evaluate the raw weights instead of their exponential moving average"""
-    threads: int = 0
-    """torch CPU threads (0: torch's default)"""
-    episodes: int = 0
-    """evaluation episodes on pusht, kitchen, toolhang and transport (0: the protocol's 50)"""
-    horizon: int = 0
-    """steps per episode on toolhang and transport (0: the protocol's 700); shorter for quick looks only"""
+    threads: int | None = None
+    """torch CPU threads (default: torch's)"""
+    episodes: int | None = None
+    """evaluation episodes of the closed-loop tasks (default: the protocol's, 50)"""
+    horizon: int | None = None
+    """steps per evaluation episode (default: the protocol's); shorter for quick looks only"""
 
 
 def newest_checkpoint(task=""):
@@ -50,30 +49,8 @@ def newest_checkpoint(task=""):
     found = sorted(pathlib.Path("runs").glob(pattern), key=lambda p: p.stat().st_mtime)
     if not found:
         raise FileNotFoundError(f"no checkpoint runs/{pattern}; train one with python train.py "
-                                f"--task {task or 'lasa'}, or pass --ckpt")
+                                f"--task {task or 'TASK'}, or pass --ckpt")
     return found[-1]
-
-
-def table(name, results):
-    """One row in the layout of Table I: DTW and Jerk per NFE."""
-    head = "Method    " + "".join(f"| NFE {r['nfe']:<2}          " for r in results)
-    sub = "          " + "| DTW     Jerk    " * len(results)
-    row = f"{name:<10}" + "".join(f"| {r['dtw']:.4f}  {r['jerk']:<7.1f} " for r in results)
-    return "\n".join([head, sub, row])
-
-
-def save_figure(task, results, path, title):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(3.2 * len(results), 3.4))
-    for i, r in enumerate(results):
-        ax = fig.add_subplot(1, len(results), i + 1, projection="3d")
-        task.draw(ax, r["demos"], r["paths"], f"{title}, NFE {r['nfe']}: DTW {r['dtw']:.3f}, Jerk {r['jerk']:.1f}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
 
 
 def main(argv=None):
@@ -87,30 +64,25 @@ def main(argv=None):
         raise ValueError(f"{ckpt_path} is a {config['task']} checkpoint, not {args.task}")
     policy = policy_from_checkpoint(checkpoint, ema=not args.raw)
     task = envs.load(config["task"])
-    # what evaluate() reads, e.g. .shape
-    task_args = types.SimpleNamespace(**config, episodes=args.episodes, horizon=args.horizon)
+    options = task.options(config["data"], config["obs"], config["holdout"], args.episodes, args.horizon)
     results = []
     for nfe in tqdm(args.nfe, desc="rollouts per NFE", leave=False):
         generator = torch.Generator().manual_seed(args.seed)
         start = time.time()
-        scores = task.evaluate(lambda obs: policy(obs, nfe, generator), task_args)
+        scores = task.evaluate(lambda obs: policy(obs, nfe, generator), options)
         results.append({"nfe": nfe, **scores, "seconds": time.time() - start})
     name = PAPER_NAMES.get(config["method"], config["method"])
-    where = f"{config['task']} {config['shape']}" if config["task"] == "lasa" else config["task"]
-    print(f"{ckpt_path} ({where}, step {checkpoint['step']})")
-    print(getattr(task, "table", table)(name, results))
+    print(f"{ckpt_path} ({task.run_name(options)}, step {checkpoint['step']})")
+    print(task.table(name, results))
 
     json_path = pathlib.Path(args.json) if args.json else ckpt_path.with_name("eval.json")
     plain = [{k: v for k, v in r.items() if not isinstance(v, np.ndarray)} for r in results]  # no rollouts
     json_path.write_text(json.dumps({"checkpoint": str(ckpt_path), "step": checkpoint["step"], "config": config,
                                      "ema": not args.raw, "results": plain}, indent=2))
-    figure_path = pathlib.Path(args.figure) if args.figure else ckpt_path.with_name("eval.png")
-    if hasattr(task, "save_figure"):
+    figure_path = None
+    if task.save_figure is not None:
+        figure_path = pathlib.Path(args.figure) if args.figure else ckpt_path.with_name("eval.png")
         task.save_figure(results, figure_path, name)
-    elif hasattr(task, "draw"):
-        save_figure(task, results, figure_path, name)
-    else:  # Franka Kitchen: no picture
-        figure_path = None
     print(f"scores: {json_path}" + (f"; picture: {figure_path}" if figure_path else ""))
     return plain
 

@@ -127,7 +127,29 @@ def load_checkpoint(path):
         raise ValueError(f"{path} is not a readable checkpoint (truncated or not a torch file): {error}") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
         raise ValueError(f"{path} is not an RMFP checkpoint (expected format {FORMAT!r})")
+    checkpoint["config"] = upgrade_config(checkpoint["config"])
     return checkpoint
+
+
+# train.py's task options before they became --data, --obs and --holdout: task -> (data, obs, holdout) keys
+_FORMER_OPTIONS = {"lasa": ("shape", None, None), "pusht": ("pusht_data", "pusht_obs", None),
+                   "kitchen": ("kitchen_data", None, None), "yam": ("yam_data", "yam_obs", "yam_holdout"),
+                   "toolhang": ("robomimic_data", "robomimic_obs", None),
+                   "transport": ("robomimic_data", "robomimic_obs", None)}
+_FORMER_KEYS = {"shape", "pusht_data", "pusht_obs", "kitchen_data", "yam_data", "yam_obs", "yam_holdout",
+                "robomimic_data", "robomimic_obs"}
+
+
+def upgrade_config(config):
+    """A config written before the task options became generic, in today's keys; today's pass unchanged."""
+    if "data" in config:
+        return config
+    data, obs, holdout = _FORMER_OPTIONS[config["task"]]
+    new = {k: v for k, v in config.items() if k not in _FORMER_KEYS}
+    new["data"] = config.get(data) or f"data/{config['task']}_expert.hdf5"  # robomimic's empty default
+    new["obs"] = config[obs] if obs else "state"
+    new["holdout"] = config[holdout] if holdout else 0
+    return new
 
 
 def build_net(spec):

@@ -1,25 +1,137 @@
-"""Benchmarks, one small file each. A task module offers:
+"""Benchmarks, one small file each, behind one interface: a `Task` (what train.py and eval.py call) and the
+`Options` a user gives it (--data, --obs, --holdout; --episodes and --horizon at evaluation).
 
-    ACTION_MANIFOLD, To, Tp, Ta       the action manifold A and the observation/prediction/action horizons
-    EPOCHS                            train.py's default number of epochs on the task
-    training_data(args) -> (obs (N, To, obs_dim), chunks (N, Tp, D))   every training window, numpy
-    evaluate(policy, args) -> dict    closed-loop scores of policy(obs (B, To, obs_dim)) -> (B, Tp, D)
-    table(name, results), save_figure(results, path, title)   optional: eval.py's printout and picture
+    task = envs.load("pusht")
+    options = task.options(data=None, obs="image")        # None: the task's default
+    obs, chunks = task.training_data(options)             # (N, To, o) or {"state": ..., camera: ...}, (N, Tp, D)
+    scores = task.evaluate(policy, options)               # policy(obs (B, To, o)) -> (B, Tp, D) on A^Tp
+    print(task.table("RMF-x1", [{"nfe": 1, **scores}]))
 
-With cameras, obs is a dict {"state": (N, To, obs_dim), camera: (N, To, H, W, 3) uint8, ...} in both places
-(policy.py and nets.VisionEncoder read it).
-
-`load(task)` imports the module of a --task name, so that one benchmark's simulator is not needed by another;
-a module that serves several tasks (robomimic.py: toolhang, transport) gives each its interface by for_task(task).
+Every env module defines TASKS, a {name: Task} dict; `load(name)` imports only the module of that task, so
+that one benchmark's simulator is not needed by another. A task's default demonstrations, when missing,
+are recorded on first use by its scripted expert (`task.expert`, a module run as python -m envs.X_expert).
+The shared pieces of the env modules live here too: `windows` (the training windows of episodes) and
+`nfe_table` (the layout of the paper's tables, one column group per NFE).
 """
+import dataclasses
 import importlib
+import pathlib
+from typing import Callable
 
-TASKS = ("lasa", "pusht", "kitchen", "yam", "toolhang", "transport")
-MODULES = {"toolhang": "robomimic", "transport": "robomimic"}  # tasks that share a module
+import numpy as np
+
+MODULES = {"lasa": "lasa", "pusht": "pusht", "kitchen": "kitchen", "yam": "yam", "toolhang": "robomimic",
+           "transport": "robomimic"}  # task name -> module of envs/
+TASK_NAMES = tuple(MODULES)
 
 
-def load(task):
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
-    module = importlib.import_module(f"envs.{MODULES.get(task, task)}")
-    return module.for_task(task) if hasattr(module, "for_task") else module
+@dataclasses.dataclass(frozen=True)
+class Options:
+    """A task's options, resolved: what its training_data and evaluate read."""
+    data: str
+    """the demonstrations: a file or folder (LASA: the shape's name)"""
+    obs: str
+    """the observation kind, one of the task's obs_kinds"""
+    holdout: int = 0
+    """episodes (the last recorded) left out of training, for an open-loop score (tasks with holdout only)"""
+    episodes: int | None = None
+    """evaluation episodes (None: the protocol's)"""
+    horizon: int | None = None
+    """steps per evaluation episode (None: the protocol's); shorter for quick looks only"""
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """One benchmark as train.py and eval.py see it."""
+    name: str
+    action_manifold: object
+    """the action manifold A (manifolds.py); a chunk lives on A^Tp"""
+    To: int
+    """observation horizon: observations stacked per policy call"""
+    Tp: int
+    """prediction horizon: actions per chunk"""
+    Ta: int
+    """action horizon: actions of a chunk executed before the next call"""
+    epochs: int
+    """train.py's default number of passes over the training windows"""
+    data: str
+    """the default --data"""
+    obs_kinds: tuple[str, ...]
+    """the observation kinds --obs accepts; the first is the default"""
+    windows: Callable
+    """options -> (obs, chunks): every training window of the demonstrations"""
+    evaluate: Callable
+    """(policy, options) -> scores: closed-loop (or, for the arm, open-loop) scores of a policy"""
+    table: Callable
+    """(method name, [{"nfe": n, **scores}, ...]) -> the paper's table rows as text"""
+    lambda_semi: float = 1.0
+    """the weight of L_semi in Eq. (12) (Sec. III-C: 5 on spherical LASA, 1 elsewhere)"""
+    prior: str = "hemi"
+    """the prior on spherical factors: hemi, uni or wrapped (manifolds.make_prior)"""
+    expert: str = ""
+    """the module that records the default demonstrations when they are missing ('' for none)"""
+    holdout: bool = False
+    """whether --holdout applies (the arm's recordings)"""
+    data_in_run_name: bool = False
+    """whether the run folder's name carries --data (LASA's shape)"""
+    save_figure: Callable | None = None
+    """(results, path, title) -> None: eval.py's picture, or None for a task without one"""
+
+    def options(self, data=None, obs=None, holdout=0, episodes=None, horizon=None):
+        """Options with each None replaced by the task's default, checked against what the task accepts."""
+        obs = self.obs_kinds[0] if obs is None else obs
+        if obs not in self.obs_kinds:
+            raise ValueError(f"--obs must be one of {', '.join(self.obs_kinds)} on {self.name}, got {obs!r}")
+        if holdout and not self.holdout:
+            raise ValueError(f"--holdout applies to recorded arm episodes (yam), not to {self.name}")
+        if holdout < 0 or (episodes is not None and episodes < 1) or (horizon is not None and horizon < 1):
+            raise ValueError(f"--holdout must be >= 0, --episodes and --horizon >= 1; got {holdout}, {episodes}, "
+                             f"{horizon}")
+        return Options(self.data if data is None else data, obs, holdout, episodes, horizon)
+
+    def training_data(self, options):
+        """Every training window, (obs, chunks); the default demonstrations are recorded first if missing."""
+        if self.expert and options.data == self.data and not pathlib.Path(options.data).exists():
+            importlib.import_module(self.expert).record_default(self.name, options)
+        return self.windows(options)
+
+    def run_name(self, options):
+        return f"{self.name}-{options.data}" if self.data_in_run_name else self.name
+
+
+def load(name):
+    """The Task of a --task name."""
+    if name not in MODULES:
+        raise ValueError(f"unknown task {name!r}; choose one of {', '.join(TASK_NAMES)}")
+    return importlib.import_module(f"envs.{MODULES[name]}").TASKS[name]
+
+
+def windows(obs, actions, episode_ends, obs_horizon, horizon):
+    """Every (observation stack, action chunk) of consecutive episodes: at step k the observations k-To+1..k and
+    the actions k..k+Tp-1 (the action at k is the one commanded after observing k), indices clamped to the
+    episode (its first or last step repeated). obs (N, ...) or a dict of them, actions (N, D), episode_ends (E,)
+    rising to N -> (N, To, ...) (or the dict of them), (N, Tp, D)."""
+    starts = np.concatenate([[0], episode_ends[:-1]])
+    obs_index, act_index = [], []
+    for start, end in zip(starts, episode_ends):
+        k = np.arange(start, end)[:, None]
+        obs_index.append(np.clip(k + np.arange(1 - obs_horizon, 1), start, end - 1))
+        act_index.append(np.clip(k + np.arange(horizon), start, end - 1))
+    obs_index, act_index = np.concatenate(obs_index), np.concatenate(act_index)
+    if isinstance(obs, dict):
+        return {k: v[obs_index] for k, v in obs.items()}, actions[act_index]
+    return obs[obs_index], actions[act_index]
+
+
+def nfe_table(name, results, columns, name_width=10):
+    """The paper's table layout: a column group per NFE. columns: ((label, key, width, format), ...) of one
+    group; a second header row names the columns when a group has several."""
+    group = sum(width for _, _, width, _ in columns) + len(columns) - 1
+    head = " " * name_width + "".join(f"| NFE {r['nfe']:<{group - 4}}" for r in results)
+    rows = [("Method" + head[6:])]
+    if len(columns) > 1:
+        rows.append(" " * name_width + "".join("| " + " ".join(f"{label:<{w}}" for label, _, w, _ in columns)
+                                                for _ in results))
+    rows.append(f"{name:<{name_width}}" + "".join(
+        "| " + " ".join(f"{format(r[key], fmt):<{w}}" for _, key, w, fmt in columns) for r in results))
+    return "\n".join(rows)

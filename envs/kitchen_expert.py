@@ -1,6 +1,6 @@
 """A scripted end-effector expert for Franka Kitchen and the offline generator of its demonstrations.
 
-    python envs/kitchen_expert.py [--episodes 40] [--seed 0] [--out data/kitchen_expert.hdf5]
+    python -m envs.kitchen_expert [--episodes 40] [--seed 0] [--out data/kitchen_expert.hdf5]
 
 How the expert works. It plans in end-effector space, from the positions of the model's object sites and
 joint anchors read at the start of each subtask, and commands poses through KitchenPoseEnv (differential
@@ -38,17 +38,13 @@ Exports: ORDERS, Expert, expert_episode, generate, Args, main.
 import dataclasses
 import io
 import pathlib
-import sys
 import time
 
 import numpy as np
 
-if __name__ == "__main__":
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-
-from atomic import write_atomically  # noqa: E402
-from envs.kitchen import EVAL_STEPS, KitchenPoseEnv, to_action  # noqa: E402
-from envs.kitchen_control import FINGER_MAX, quat_multiply  # noqa: E402
+from atomic import write_atomically
+from envs.kitchen import EVAL_STEPS, KitchenPoseEnv, to_action
+from envs.kitchen_control import FINGER_MAX, quat_multiply
 
 GRASP_DEPTH = 0.03  # grasp point ahead of the site along its approach axis
 FORWARD = np.array([0.5, -0.5, -0.5, -0.5])  # site axes: x = world z, y = world x, z (approach) = world y
@@ -211,6 +207,11 @@ def generate(path, episodes=40, seed=0, progress=True):
 
     write_atomically(path, write)
     return np.array(counts)
+
+
+def record_default(task, options):
+    """The Task's hook: record the default demonstrations at options.data on first use."""
+    generate(options.data)
 
 
 @dataclasses.dataclass

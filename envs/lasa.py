@@ -15,14 +15,18 @@ Protocol, after Braun et al. (2024), whom the paper follows:
   scores 1.0). Both are reported as the median over starts (and over characters in Table I).
 - The ten characters of the benchmark: BENCHMARK.
 
-Exports: SHAPES, MULTIMODAL, BENCHMARK, horizons To/Tp/Ta, ACTION_MANIFOLD, EPOCHS, load_demos, project,
-unproject, windows, training_data, rollout, evaluate, dtw, jerk, score, draw.
+The task's data (--data) is the shape's name, WShape by default.
+
+Exports: TASKS (the "lasa" Task), SHAPES, MULTIMODAL, BENCHMARK, horizons To/Tp/Ta, ACTION_MANIFOLD, EPOCHS,
+load_demos, project, unproject, windows, training_data, rollout, evaluate, dtw, jerk, score, table, draw,
+save_figure.
 """
 import contextlib
 import io
 
 import numpy as np
 
+import envs
 from manifolds import Sphere
 
 SHAPES = ("Angle", "BendedLine", "CShape", "DoubleBendedLine", "GShape", "heee", "JShape", "JShape_2", "Khamesh",
@@ -36,6 +40,7 @@ To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Sphere(2)
 EPOCHS = 100  # train.py's default budget on this task: 2100 steps, about 7 minutes on 2 CPU cores
 LAMBDA_SEMI = 5.0  # weight of L_semi in Eq. (12) on this task, the paper's (Sec. III-C); 1 on the other tasks
+DEFAULT_SHAPE = "WShape"
 
 
 def _raw(shape):
@@ -77,15 +82,14 @@ def windows(demos, obs_horizon=To, horizon=Tp):
     k+1..k+Tp, indices clamped to the demonstration (padding with its first or last point).
     demos (N, L, 3) -> obs (N * L, To, 3), chunks (N * L, Tp, 3)."""
     n, length, _ = demos.shape
-    k = np.arange(length)[:, None]
-    obs_index = np.clip(k + np.arange(1 - obs_horizon, 1), 0, length - 1)  # (L, To)
-    act_index = np.clip(k + np.arange(1, horizon + 1), 0, length - 1)  # (L, Tp)
-    return demos[:, obs_index].reshape(n * length, obs_horizon, 3), demos[:, act_index].reshape(n * length, horizon, 3)
+    following = np.concatenate([demos[:, 1:], demos[:, -1:]], 1)  # the action at k is the point k + 1
+    ends = length * np.arange(1, n + 1)
+    return envs.windows(demos.reshape(-1, 3), following.reshape(-1, 3), ends, obs_horizon, horizon)
 
 
-def training_data(args):
-    """Every (observation, chunk) window of the demonstrations of args.shape."""
-    return windows(load_demos(args.shape))
+def training_data(options):
+    """Every (observation, chunk) window of the demonstrations of the shape options.data."""
+    return windows(load_demos(options.data))
 
 
 def rollout(policy, starts, length=LENGTH, obs_horizon=To, action_horizon=Ta):
@@ -98,9 +102,9 @@ def rollout(policy, starts, length=LENGTH, obs_horizon=To, action_horizon=Ta):
     return np.stack(path[obs_horizon - 1:obs_horizon - 1 + length], 1)
 
 
-def evaluate(policy, args):
+def evaluate(policy, options):
     """Roll the policy out from every demonstration's start and score the paths against the demonstrations."""
-    demos = load_demos(args.shape)
+    demos = load_demos(options.data)
     paths = rollout(policy, demos[:, 0])
     return {**score(paths, demos), "paths": paths, "demos": demos}
 
@@ -167,3 +171,28 @@ def draw(ax, demos, paths=None, title=None):
     ax.set_axis_off()
     if title:
         ax.set_title(title, fontsize=9)
+
+
+def table(name, results):
+    """One row in the layout of Table I: DTW and Jerk per NFE."""
+    return envs.nfe_table(name, results, (("DTW", "dtw", 7, ".4f"), ("Jerk", "jerk", 7, ".1f")))
+
+
+def save_figure(results, path, title):
+    """The paper's Fig. 1, one sphere per NFE, at path."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(3.2 * len(results), 3.4))
+    for i, r in enumerate(results):
+        ax = fig.add_subplot(1, len(results), i + 1, projection="3d")
+        draw(ax, r["demos"], r["paths"], f"{title}, NFE {r['nfe']}: DTW {r['dtw']:.3f}, Jerk {r['jerk']:.1f}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+TASKS = {"lasa": envs.Task(
+    "lasa", ACTION_MANIFOLD, To, Tp, Ta, EPOCHS, data=DEFAULT_SHAPE, obs_kinds=("state",), windows=training_data,
+    evaluate=evaluate, table=table, lambda_semi=LAMBDA_SEMI, data_in_run_name=True, save_figure=save_figure)}

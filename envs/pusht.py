@@ -33,10 +33,11 @@ executed (10 Hz, as recorded). Evaluation: 50 episodes from seeds 100000 + i, at
 
 Demonstrations live in one layout, Diffusion Policy's replay buffer: data/state (N, 5) = agent x, y,
 block x, y, angle; data/action (N, 2) the commanded target; data/keypoint (N, 9, 2); meta/episode_ends.
-`load_replay` reads their pusht_cchi_v7_replay.zarr or our generated .npz (pusht_expert.py writes it).
+`load_replay` reads their pusht_cchi_v7_replay.zarr or our generated .npz (python -m envs.pusht_expert writes
+it; the default --data, data/pusht_expert.npz, is recorded on first use).
 
-Exports: To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, GOAL_POSE, to_sphere, to_plane, tee_polygon, keypoints, coverage,
-PushTEnv, load_replay, windows, render_states, training_data, evaluate, table, render_state, save_figure.
+Exports: TASKS (the "pusht" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, GOAL_POSE, to_sphere, to_plane, tee_polygon,
+keypoints, coverage, PushTEnv, load_replay, render_states, training_data, evaluate, table, render_state, save_figure.
 """
 import pathlib
 
@@ -45,6 +46,7 @@ import numpy as np
 import pymunk
 import shapely
 
+import envs
 from manifolds import Sphere
 
 To, Tp, Ta = 2, 16, 8
@@ -222,7 +224,7 @@ def load_replay(path):
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no Push-T demonstrations at {path}; generate them with "
-                                f"python envs/pusht_expert.py --out {path}")
+                                f"python -m envs.pusht_expert --out {path}")
     if path.suffix == ".zarr":
         import zarr
         root = zarr.open_group(str(path), mode="r")
@@ -247,19 +249,6 @@ def load_replay(path):
     return data
 
 
-def windows(obs, actions, episode_ends, obs_horizon=To, horizon=Tp):
-    """Every (observation stack, action chunk) of the episodes: at step k the observations k-To+1..k and
-    the actions k..k+Tp-1 (the action at k is the target commanded after observing k), indices clamped
-    to the episode. obs (N, o), actions (N, d) -> (N, To, o), (N, Tp, d)."""
-    starts = np.concatenate([[0], episode_ends[:-1]])
-    obs_index, act_index = [], []
-    for start, end in zip(starts, episode_ends):
-        k = np.arange(start, end)[:, None]
-        obs_index.append(np.clip(k + np.arange(1 - obs_horizon, 1), start, end - 1))
-        act_index.append(np.clip(k + np.arange(horizon), start, end - 1))
-    return obs[np.concatenate(obs_index)], actions[np.concatenate(act_index)]
-
-
 def render_states(states, size=96):
     """Frames (N, size, size, 3) uint8 of states (N, 5), with a progress bar (about 1 ms a frame)."""
     from tqdm import tqdm
@@ -267,28 +256,15 @@ def render_states(states, size=96):
     return np.stack([render_state(s, size) for s in tqdm(states, desc="rendering Push-T frames", leave=False)])
 
 
-def observation_kind(args):
-    kind = getattr(args, "pusht_obs", "state")
-    if kind not in ("state", "image"):
-        raise ValueError(f"pusht_obs must be 'state' or 'image', got {kind!r}")
-    return kind
-
-
-def training_data(args):
-    """The windows of the demonstrations at args.pusht_data, chunks on S^2; the default file is generated
-    by the expert (pusht_expert.py) on first use. With args.pusht_obs = "image" the observations are
-    {"state": agent position, "image": the 96 x 96 frame rendered from the recorded state}."""
-    kind = observation_kind(args)
-    path = pathlib.Path(getattr(args, "pusht_data", DEFAULT_DATA))
-    if not path.exists() and str(path) == DEFAULT_DATA:
-        from envs import pusht_expert
-        pusht_expert.generate(path)
-    data = load_replay(path)
+def training_data(options):
+    """The windows of the demonstrations at options.data, chunks on S^2. With options.obs = "image" the
+    observations are {"state": agent position, "image": the 96 x 96 frame rendered from the recorded state}."""
+    data = load_replay(options.data)
     states, actions, ends = data["state"], to_sphere(data["action"]), data["episode_ends"]
-    if kind == "state":
-        return windows(state_observation(states), actions, ends)
-    agent, chunks = windows(states[:, :2], actions, ends)
-    frames, _ = windows(render_states(states), actions[:, :0], ends)
+    if options.obs == "state":
+        return envs.windows(state_observation(states), actions, ends, To, Tp)
+    agent, chunks = envs.windows(states[:, :2], actions, ends, To, Tp)
+    frames, _ = envs.windows(render_states(states), actions[:, :0], ends, To, Tp)
     return {"state": agent, "image": frames}, chunks
 
 
@@ -306,25 +282,26 @@ def batch(stacks):
     return np.stack(stacks)
 
 
-def evaluate(policy, args):
-    """Roll the policy out on args.episodes (default 50) episodes from seeds 100000 + i, all in lock step,
+def evaluate(policy, options):
+    """Roll the policy out on options.episodes (default 50) episodes from seeds 100000 + i, all in lock step,
     at most 300 steps each: observe, ask for a chunk of Tp targets on S^2, execute its first Ta.
     Returns the coverage score (%), the per-episode scores and the first episode's states."""
-    n = getattr(args, "episodes", 0) or EVAL_EPISODES
-    envs = [PushTEnv(observation_kind(args), max_steps=EVAL_STEPS) for _ in range(n)]
-    history = [[e.reset(seed=EVAL_SEED + i)[0]] * To for i, e in enumerate(envs)]
+    n = EVAL_EPISODES if options.episodes is None else options.episodes
+    steps = EVAL_STEPS if options.horizon is None else options.horizon
+    sims = [PushTEnv(options.obs, max_steps=steps) for _ in range(n)]
+    history = [[e.reset(seed=EVAL_SEED + i)[0]] * To for i, e in enumerate(sims)]
     best, done = np.zeros(n), np.zeros(n, bool)
-    first = [envs[0].state]
-    for _ in range(0, EVAL_STEPS, Ta):
+    first = [sims[0].state]
+    for _ in range(0, steps, Ta):
         live = np.flatnonzero(~done)
         chunk = policy(batch([stack(history[i][-To:]) for i in live]))  # (B, Tp, 3)
         for row, i in enumerate(live):
             for target in chunk[row, :Ta]:
-                obs, reward, terminated, truncated, _ = envs[i].step(target)
+                obs, reward, terminated, truncated, _ = sims[i].step(target)
                 history[i].append(obs)
                 best[i] = max(best[i], reward)
                 if i == 0:
-                    first.append(envs[0].state)
+                    first.append(sims[0].state)
                 if terminated or truncated:  # full reward reached: the score cannot rise further
                     done[i] = True
                     break
@@ -335,8 +312,7 @@ def evaluate(policy, args):
 
 def table(name, results):
     """One row in the layout of Table II: coverage (%) per NFE."""
-    head = "Method    " + "".join(f"| NFE {r['nfe']:<4}" for r in results)
-    return "\n".join([head, f"{name:<10}" + "".join(f"| {r['coverage']:<8.1f}" for r in results)])
+    return envs.nfe_table(name, results, (("coverage", "coverage", 8, ".1f"),))
 
 
 def save_figure(results, path, title):
@@ -353,3 +329,8 @@ def save_figure(results, path, title):
     Image.fromarray(canvas).save(path)
     video = [Image.fromarray(render_state(state, size)) for state in results[-1]["first_episode"][::2]]
     video[0].save(pathlib.Path(path).with_suffix(".gif"), save_all=True, append_images=video[1:], duration=200)
+
+
+TASKS = {"pusht": envs.Task(
+    "pusht", ACTION_MANIFOLD, To, Tp, Ta, EPOCHS, data=DEFAULT_DATA, obs_kinds=("state", "image"),
+    windows=training_data, evaluate=evaluate, table=table, expert="envs.pusht_expert", save_figure=save_figure)}

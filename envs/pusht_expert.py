@@ -1,6 +1,6 @@
 """A scripted pushing expert for Push-T and the offline generator of its demonstrations.
 
-    python envs/pusht_expert.py [--episodes 200] [--seed 0] [--out data/pusht_expert.npz]   (about 25 s on 1 core)
+    python -m envs.pusht_expert [--episodes 200] [--seed 0] [--out data/pusht_expert.npz]   (about 25 s on 1 core)
 
 How the expert works. Every control step (10 Hz) it looks at the pose error of the block: the vector
 from the block's centre of gravity to the goal's, e_p (pixels), and the wrapped angle error e_theta, and
@@ -33,17 +33,13 @@ Exports: Expert, expert_episode, generate, Args, main.
 """
 import dataclasses
 import pathlib
-import sys
 import time
 
 import numpy as np
 import shapely
 
-if __name__ == "__main__":
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-
-from atomic import write_atomically  # noqa: E402
-from envs.pusht import AGENT_RADIUS, CENTRE_OF_GRAVITY, GOAL_POSE, KEYPOINTS, OUTLINE, PushTEnv, to_world  # noqa: E402
+from atomic import write_atomically
+from envs.pusht import AGENT_RADIUS, CENTRE_OF_GRAVITY, GOAL_POSE, KEYPOINTS, OUTLINE, PushTEnv, to_world
 
 MOMENT = 3000.0  # the T's moment of inertia about its centre of gravity in PushTEnv (twice the bar's)
 APPROACH, NAV_RADIUS, MAX_MOVE, MARGIN = 25.0, 105.0, 55.0, 20.0
@@ -190,6 +186,11 @@ def generate(path, episodes=200, seed=0, progress=True):
         "meta/episode_ends": np.array(ends), "meta/best_coverage": np.array(best),
         "meta/final_coverage": np.array(final), "meta/seed": np.array(seed)}))
     return np.array(final)
+
+
+def record_default(task, options):
+    """The Task's hook: record the default demonstrations at options.data on first use."""
+    generate(options.data)
 
 
 @dataclasses.dataclass

@@ -25,24 +25,27 @@ Dataset layout: robomimic's hdf5 (h5py): group `data` with attribute `env_args` 
 env_kwargs that recreate the environment) and `total`; `data/demo_N` with attribute `num_samples` and datasets
 obs/<key>, next_obs/<key>, actions (T, D), rewards (T,), dones (T,), states (T, S) (MuJoCo's flattened state);
 an optional `mask` group. `load_hdf5` reads robomimic's own files (low-dim or image) and ours; `write_hdf5`
-writes ours atomically (robomimic_expert.py records the demonstrations).
+writes ours atomically (python -m envs.robomimic_expert records the demonstrations; the default --data,
+data/<task>_expert.hdf5, is recorded on first use).
 
-Exports: TASKS, To, Tp, Ta, EPOCHS, for_task, state_keys, camera_keys, default_data, env_args, env_kwargs, make_env,
-RobomimicEnv, load_hdf5, write_hdf5, windows, training_data, evaluate, table.
+Exports: TASKS (the "toolhang" and "transport" Tasks), ROBOSUITE, To, Tp, Ta, EPOCHS, state_keys, camera_keys,
+default_data, env_args, env_kwargs, make_env, RobomimicEnv, load_hdf5, write_hdf5, training_data, evaluate, table.
 """
+import functools
 import json
 import pathlib
 
 import numpy as np
 
+import envs
 from manifolds import Euclidean
 
 To, Tp, Ta = 2, 16, 8
 EPOCHS = 50  # train.py's default; see README, "Robomimic"
 HORIZON, CONTROL_HZ = 700, 20
-EVAL_EPISODES, EVAL_SEED = 50, 100_000
+EVAL_EPISODES, EVAL_SEED, EVAL_BATCH = 50, 100_000, 10  # EVAL_BATCH episodes run in lock step
 ARM_KEYS = ("eef_pos", "eef_quat", "gripper_qpos")
-TASKS = {  # our task name -> robosuite environment, robots, extra kwargs, arms and robomimic's cameras
+ROBOSUITE = {  # our task name -> robosuite environment, robots, extra kwargs, arms and robomimic's cameras
     "toolhang": {"env_name": "ToolHang", "robots": ["Panda"], "kwargs": {}, "arms": 1,
                  "cameras": ["sideview", "robot0_eye_in_hand"], "image_size": 240},
     "transport": {"env_name": "TwoArmTransport", "robots": ["Panda", "Panda"],
@@ -52,24 +55,13 @@ TASKS = {  # our task name -> robosuite environment, robots, extra kwargs, arms 
 }
 
 
-def for_task(task):
-    """The task interface of envs/__init__.py for one of TASKS: this module's functions and the task's
-    ACTION_MANIFOLD, R^7 per arm."""
-    import types
-
-    if task not in TASKS:
-        raise ValueError(f"unknown robomimic task {task!r}; choose one of {', '.join(TASKS)}")
-    return types.SimpleNamespace(ACTION_MANIFOLD=Euclidean(7 * TASKS[task]["arms"]), To=To, Tp=Tp, Ta=Ta,
-                                 EPOCHS=EPOCHS, training_data=training_data, evaluate=evaluate, table=table)
-
-
 def state_keys(task):
     """robomimic's low-dimensional observation keys of a task, in the order they are concatenated."""
-    return [f"robot{i}_{k}" for i in range(TASKS[task]["arms"]) for k in ARM_KEYS] + ["object"]
+    return [f"robot{i}_{k}" for i in range(ROBOSUITE[task]["arms"]) for k in ARM_KEYS] + ["object"]
 
 
 def camera_keys(task):
-    return [f"{c}_image" for c in TASKS[task]["cameras"]]
+    return [f"{c}_image" for c in ROBOSUITE[task]["cameras"]]
 
 
 def default_data(task):
@@ -87,7 +79,7 @@ def controller_config():
 
 def env_kwargs(task, cameras=False):
     """Everything robosuite.make needs besides env_name, as robomimic's env_args["env_kwargs"] holds it."""
-    spec = TASKS[task]
+    spec = ROBOSUITE[task]
     size = spec["image_size"]
     return {"robots": spec["robots"], **spec["kwargs"], "controller_configs": controller_config(),
             "control_freq": CONTROL_HZ, "horizon": HORIZON, "ignore_done": True, "reward_shaping": False,
@@ -98,16 +90,16 @@ def env_kwargs(task, cameras=False):
 
 def make_env(task, cameras=False):
     """A robosuite environment of a task (headless; offscreen cameras only if asked for)."""
-    if task not in TASKS:
-        raise ValueError(f"unknown robomimic task {task!r}; choose one of {', '.join(TASKS)}")
+    if task not in ROBOSUITE:
+        raise ValueError(f"unknown robomimic task {task!r}; choose one of {', '.join(ROBOSUITE)}")
     import robosuite
 
-    return robosuite.make(TASKS[task]["env_name"], **env_kwargs(task, cameras))
+    return robosuite.make(ROBOSUITE[task]["env_name"], **env_kwargs(task, cameras))
 
 
 def env_args(task, cameras=False):
     """robomimic's `env_args` attribute: what recreates the environment of a dataset."""
-    return {"env_name": TASKS[task]["env_name"], "type": 1, "env_kwargs": env_kwargs(task, cameras)}
+    return {"env_name": ROBOSUITE[task]["env_name"], "type": 1, "env_kwargs": env_kwargs(task, cameras)}
 
 
 class RobomimicEnv:
@@ -118,7 +110,7 @@ class RobomimicEnv:
     def __init__(self, task, cameras=False):
         self.task, self.cameras = task, cameras
         self.env = make_env(task, cameras)
-        self.action_dim = 7 * TASKS[task]["arms"]
+        self.action_dim = 7 * ROBOSUITE[task]["arms"]
 
     def reset(self, seed=None):
         if seed is not None:
@@ -223,47 +215,20 @@ def load_hdf5(path, obs_keys, filter_key=None):
     return arguments, episodes
 
 
-def windows(obs, actions, obs_horizon=To, horizon=Tp):
-    """Every (observation stack, action chunk) of one episode, indices clamped to it (as envs/pusht.py):
-    obs (T, ...), actions (T, D) -> (T, To, ...), (T, Tp, D)."""
-    k = np.arange(len(actions))[:, None]
-    last = len(actions) - 1
-    return obs[np.clip(k + np.arange(1 - obs_horizon, 1), 0, last)], actions[np.clip(k + np.arange(horizon), 0, last)]
-
-
-def _task_options(args):
-    task = args.task
-    data = getattr(args, "robomimic_data", "") or default_data(task)
-    obs_type = getattr(args, "robomimic_obs", "state")
-    if obs_type not in ("state", "image"):
-        raise ValueError(f"robomimic_obs must be state or image, got {obs_type!r}")
-    return task, pathlib.Path(data), obs_type
-
-
-def training_data(args):
-    """The windows of the demonstrations at args.robomimic_data (default data/<task>_expert.hdf5, recorded by the
-    scripted expert on first use): obs (N, To, d), or with robomimic_obs="image" a dict {"state": (N, To, d),
-    "<camera>_image": (N, To, H, W, 3) uint8}; chunks (N, Tp, D)."""
-    task, path, obs_type = _task_options(args)
-    if not path.exists() and str(path) == default_data(task):
-        from envs import robomimic_expert
-        robomimic_expert.generate(task, path, cameras=obs_type == "image")
-    cams = camera_keys(task) if obs_type == "image" else []
+def training_data(task, options):
+    """The windows of the demonstrations at options.data: obs (N, To, d), or with options.obs = "image" a dict
+    {"state": (N, To, d), "<camera>_image": (N, To, H, W, 3) uint8}; chunks (N, Tp, D)."""
+    path = pathlib.Path(options.data)
+    cams = camera_keys(task) if options.obs == "image" else []
     _, episodes = load_hdf5(path, state_keys(task) + cams)
-    dim = 7 * TASKS[task]["arms"]
+    dim = 7 * ROBOSUITE[task]["arms"]
     if episodes[0]["actions"].shape[1] != dim:
         raise ValueError(f"{path}: actions have {episodes[0]['actions'].shape[1]} dimensions, {task} has {dim}")
-    states, images, chunks = [], {k: [] for k in cams}, []
-    for episode in episodes:
-        state = np.concatenate([episode["obs"][k].astype(np.float64) for k in state_keys(task)], 1)
-        o, a = windows(state, episode["actions"])
-        states.append(o), chunks.append(a)
-        for k in cams:
-            images[k].append(windows(episode["obs"][k], episode["actions"])[0])
-    chunks = np.concatenate(chunks)
-    if not cams:
-        return np.concatenate(states), chunks
-    return {"state": np.concatenate(states), **{k: np.concatenate(v) for k, v in images.items()}}, chunks
+    state = np.concatenate([np.concatenate([e["obs"][k].astype(np.float64) for k in state_keys(task)], 1)
+                            for e in episodes])
+    obs = {"state": state, **{k: np.concatenate([e["obs"][k] for e in episodes]) for k in cams}} if cams else state
+    actions, ends = np.concatenate([e["actions"] for e in episodes]), np.cumsum([len(e["actions"]) for e in episodes])
+    return envs.windows(obs, actions, ends, To, Tp)
 
 
 def _stack(history, cams):
@@ -281,18 +246,16 @@ STAGES = {  # task -> stage name -> test on the robosuite environment; an episod
 }
 
 
-def evaluate(policy, args):
-    """Roll the policy out on args.episodes (default 50) episodes from seeds 100000 + i, args.batch (default 10)
-    of them in lock step, at most 700 steps each: observe, ask for a chunk of Tp actions, execute its first Ta.
+def evaluate(task, policy, options, batch=EVAL_BATCH):
+    """Roll the policy out on options.episodes (default 50) episodes from seeds 100000 + i, `batch` of them in
+    lock step, at most 700 steps each: observe, ask for a chunk of Tp actions, execute its first Ta.
     Returns the success rate (%), per-episode successes and steps, and the share (%) of episodes that reached
-    each of the task's STAGES at some step. args.horizon caps the episodes (tests)."""
+    each of the task's STAGES at some step. options.horizon caps the episodes (tests, quick looks)."""
     from tqdm import tqdm
 
-    task, _, obs_type = _task_options(args)
-    n = getattr(args, "episodes", 0) or EVAL_EPISODES
-    batch = getattr(args, "batch", 0) or 10
-    horizon = getattr(args, "horizon", 0) or HORIZON  # shorter only for tests and quick looks
-    cams = camera_keys(task) if obs_type == "image" else []
+    n = EVAL_EPISODES if options.episodes is None else options.episodes
+    horizon = HORIZON if options.horizon is None else options.horizon
+    cams = camera_keys(task) if options.obs == "image" else []
     success, lengths = np.zeros(n, bool), np.zeros(n, int)
     stages = {name: np.zeros(n, bool) for name in STAGES[task]}
     bar = tqdm(total=n * horizon, desc=f"{task} rollouts", unit="step", leave=False)
@@ -332,8 +295,13 @@ def evaluate(policy, args):
 def table(name, results):
     """One row in the layout of Tables IV and V: success rate (%) per NFE; below it, the share (%) of episodes
     that reached each stage."""
-    head = "Method    " + "".join(f"| NFE {r['nfe']:<4}" for r in results)
-    rows = [f"{name:<10}" + "".join(f"| {r['success']:<8.1f}" for r in results)]
-    for stage in results[0].get("stages", {}):
+    rows = [envs.nfe_table(name, results, (("success", "success", 8, ".1f"),))]
+    for stage in results[0]["stages"]:
         rows.append(f"  {stage}: " + " ".join(f"{r['stages'][stage]:.1f}" for r in results))
-    return "\n".join([head, *rows])
+    return "\n".join(rows)
+
+
+TASKS = {task: envs.Task(
+    task, Euclidean(7 * spec["arms"]), To, Tp, Ta, EPOCHS, data=default_data(task), obs_kinds=("state", "image"),
+    windows=functools.partial(training_data, task), evaluate=functools.partial(evaluate, task), table=table,
+    expert="envs.robomimic_expert") for task, spec in ROBOSUITE.items()}

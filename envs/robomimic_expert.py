@@ -1,6 +1,6 @@
 """Scripted experts for Robomimic Transport and Tool Hang, and the offline generator of their demonstrations.
 
-    python envs/robomimic_expert.py --task transport|toolhang [--episodes 20] [--seed 0] [--out FILE] [--cameras]
+    python -m envs.robomimic_expert --task transport|toolhang [--episodes 20] [--seed 0] [--out FILE] [--cameras]
 
 The robomimic human datasets cannot be downloaded here, so the experts of envs/robomimic_scripts.py (its
 docstring says how they work and what they measure) read the privileged simulator state and drive the arms through
@@ -13,20 +13,16 @@ seed (the lift height, where the lid goes down, the handover height), so demonst
 Tool Hang script draws nothing: its scenes differ already). Written atomically
 in robomimic's hdf5 layout, with only the successful episodes unless --keep-failures.
 
-Exports: SCRIPTS, expert_episode, generate, Args, main.
+Exports: SCRIPTS, expert_episode, generate, record_default, Args, main.
 """
 import dataclasses
 import pathlib
-import sys
 import time
 
 import numpy as np
 
-if __name__ == "__main__":
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-
-from envs.robomimic import HORIZON, TASKS, RobomimicEnv, camera_keys, env_args, state_keys, write_hdf5  # noqa: E402
-from envs.robomimic_scripts import toolhang_script, transport_script  # noqa: E402
+from envs.robomimic import HORIZON, ROBOSUITE, RobomimicEnv, camera_keys, env_args, state_keys, write_hdf5
+from envs.robomimic_scripts import toolhang_script, transport_script
 
 SCRIPTS = {"transport": transport_script, "toolhang": toolhang_script}
 
@@ -84,6 +80,11 @@ def generate(task, path, episodes=20, seed=0, cameras=False, keep_failures=False
     return np.array(successes)
 
 
+def record_default(task, options):
+    """The Task's hook: record the default demonstrations at options.data on first use."""
+    generate(task, options.data, cameras=options.obs == "image")
+
+
 @dataclasses.dataclass
 class Args:
     task: str = "transport"
@@ -105,8 +106,8 @@ def main(argv=None):
     from envs.robomimic import default_data
 
     args = cli.parse(Args, argv, description=__doc__)
-    if args.task not in TASKS:
-        raise SystemExit(f"--task must be one of {', '.join(TASKS)}, got {args.task!r}")
+    if args.task not in ROBOSUITE:
+        raise SystemExit(f"--task must be one of {', '.join(ROBOSUITE)}, got {args.task!r}")
     out = args.out or default_data(args.task)
     start = time.time()
     success = generate(args.task, out, args.episodes, args.seed, args.cameras, args.keep_failures)
