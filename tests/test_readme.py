@@ -152,3 +152,19 @@ def test_equation_map_names_code_and_tests_that_exist():
             if not found:
                 missing.append(f"{equation}: no test {name}")
     assert not missing, "\n".join(missing)
+
+
+def test_layout_names_files_that_exist():
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("## Layout", 1)[1].split("```", 2)[1]
+    missing = []
+    for line in block.splitlines():
+        if not line.strip() or line.startswith(" "):  # a description's second line
+            continue
+        names = re.split(r"\s{2,}", line)[0].split(", ")
+        folder = names[0].rsplit("/", 1)[0] + "/" if names and "/" in names[0].rstrip("/") else ""
+        for i, name in enumerate(names):
+            path = ROOT / (name if i == 0 or "/" in name else folder + name)
+            if not path.exists():
+                missing.append(str(path.relative_to(ROOT)))
+    assert not missing, f"README's layout names files that do not exist: {', '.join(missing)}"
