@@ -144,7 +144,7 @@ def test_equation_map_names_code_and_tests_that_exist():
         file, *names = re.findall(r"`([^`]+)`", code)
         source = (ROOT / file).read_text()
         for name in names:
-            for part in name.split("(")[0].split("."):  # RMFP.algorithm_1, u_theta(head="x1")
+            for part in name.split("(")[0].split("."):  # RMFP.loss, u_theta(head="x1")
                 if not defines(source, part):
                     missing.append(f"{equation}: {file} defines no {part}")
         for name in re.findall(r"`([^`]+)`", test):
