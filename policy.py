@@ -127,7 +127,8 @@ def load_checkpoint(path):
         raise ValueError(f"{path} is not a readable checkpoint (truncated or not a torch file): {error}") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
         raise ValueError(f"{path} is not an RMFP checkpoint (expected format {FORMAT!r})")
-    checkpoint["config"] = upgrade_config(checkpoint["config"])
+    if "config" in checkpoint:
+        checkpoint["config"] = upgrade_config(checkpoint["config"])
     return checkpoint
 
 

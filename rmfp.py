@@ -122,22 +122,9 @@ class RMFP:
         s, r, t = sample_semigroup_times(shape[0], dtype, device)
         return {"s_anchor": sample_anchor_time(shape[0], dtype, device), "s": s, "r": r, "t": t}
 
-    def algorithm_1(self, net, a0, a1, cond, draws):
-        """Algorithm 1 line by line: a0 ~ rho_0, a1 demonstrated chunks (B, Tp, D), cond = enc_theta(o)."""
-        M, head, s_anchor, s, r, t = self.manifold, self.head, draws["s_anchor"], draws["s"], draws["r"], draws["t"]
-        # anchor term
-        a_anchor, da_anchor = M.geodesic(a0, a1, as_time(s_anchor, a0))
-        u_anchor = u_theta(net, M, head, a_anchor, s_anchor, s_anchor, cond)
-        anchor = anchor_loss(M, a_anchor, u_anchor, da_anchor, s_anchor, self.eps)
-        # semigroup term: two frozen legs, then the single jump that carries the gradient
-        a_s, _ = M.geodesic(a0, a1, as_time(s, a0))
-        target = bootstrap_target(net, M, head, a_s, s, r, t, cond)
-        semi = semigroup_loss(M, a_s, u_theta(net, M, head, a_s, s, t, cond), target, r, self.eps)
-        return total_loss(anchor, semi, self.lambda_anchor, self.lambda_semi), {"anchor": anchor, "semi": semi}
-
     def loss(self, net, a0, a1, cond, draws=None):
-        """Algorithm 1 as computed for training: the same losses as algorithm_1, with the anchor and the
-        jump, the two evaluations that carry the gradient, in one batched forward and backward."""
+        """Algorithm 1 as computed for training (its line-by-line form is the oracle of tests/test_rmfp.py): the
+        anchor and the jump, the two evaluations that carry the gradient, in one batched forward and backward."""
         M, head, n = self.manifold, self.head, a0.shape[0]
         d = draws if draws is not None else self.draw(a1.shape, a1.dtype, a1.device)
         a_anchor, da_anchor = M.geodesic(a0, a1, as_time(d["s_anchor"], a0))

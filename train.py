@@ -193,8 +193,10 @@ def main(argv=None):
     path, step = folder / "ckpt.pt", 0
     if args.resume and path.exists():
         state = load_checkpoint(path)
+        # an option newer than the checkpoint counts as unchanged while it keeps the task's default
+        defaults = dataclasses.asdict(resolve(Args(task=args.task))[0])
         changed = [k for k, v in dataclasses.asdict(args).items()
-                   if k not in RESUMABLE and state["config"].get(k) != v]
+                   if k not in RESUMABLE and state["config"].get(k, defaults[k]) != v]
         if changed:
             raise ValueError(f"{path} was written with other values of {', '.join(changed)}; resume with the same options")
         if state.get("world_size", 1) != world:

@@ -1,9 +1,9 @@
 """Table III of the paper: Franka Kitchen, success rate (%) at NFE 1, 2, 5 and 10.
 
-    python benchmarks/kitchen_table.py [--methods rfmp rmfp-x1 ...] [--priors uni hemi] [--episodes 50]
+    python -m benchmarks.kitchen_table [--methods rfmp rmfp-x1 ...] [--priors uni hemi] [--episodes 50]
                                        [--epochs N] [--out runs/kitchen_table] [-- extra train.py options]
 
-Generates the expert demonstrations if the dataset file is missing (envs/kitchen_expert.py), trains each
+Generates the expert demonstrations if the dataset file is missing (python -m envs.kitchen_expert), trains each
 method on them with train.py (seeded; finished runs are kept, unfinished ones resume from their
 checkpoint), the flow methods (rfmp, rmfp-v, rmfp-x1) once per prior on S^3 (-uni, -hemi) and the
 diffusion ones once (they draw from their forward process's terminal law), evaluates every run with
@@ -22,13 +22,12 @@ import time
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
-import cli  # noqa: E402
-from envs import kitchen  # noqa: E402
-from envs.kitchen_expert import expert_episode, generate  # noqa: E402
-from policy import PAPER_NAMES  # noqa: E402
-from runs import train_and_eval  # noqa: E402
+import cli
+from envs import kitchen
+from envs.kitchen_expert import expert_episode, generate
+from policy import PAPER_NAMES
+from benchmarks.runs import train_and_eval
 
 FLOWS = ("rfmp", "rmfp-v", "rmfp-x1")
 PAPER = {  # Table III of the paper: success rate (%) at NFE 1, 2, 5, 10
@@ -137,7 +136,7 @@ def main(argv=None):
     results, times = {}, {}
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
         futures = {pool.submit(train_and_eval, out / f"{label(m, p)}-seed{args.seed}",
-                               ["--task", "kitchen", "--method", m, "--prior", p, "--kitchen-data", args.data,
+                               ["--task", "kitchen", "--method", m, "--prior", p, "--data", args.data,
                                 "--seed", args.seed, *extra],
                                ["--nfe", *args.nfe, "--episodes", args.episodes], epochs): label(m, p) for m, p in runs}
         for i, future in enumerate(concurrent.futures.as_completed(futures), 1):

@@ -1,6 +1,6 @@
 """Table I of the paper: spherical LASA, ten characters, median DTW and Jerk at NFE 1, 2, 5 and 10.
 
-    python benchmarks/lasa_table.py [--quick] [--jobs N] [--out runs/lasa_table]
+    python -m benchmarks.lasa_table [--quick] [--jobs N] [--out runs/lasa_table]
 
 Trains rfmp, rmfp-v and rmfp-x1 on each of the ten characters with train.py (seeded; an interrupted
 table resumes where it stopped: finished runs are kept, unfinished ones continue from their
@@ -21,12 +21,11 @@ import time
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
-import cli  # noqa: E402
-from envs.lasa import BENCHMARK  # noqa: E402
-from policy import PAPER_NAMES  # noqa: E402
-from runs import train_and_eval  # noqa: E402
+import cli
+from envs.lasa import BENCHMARK
+from policy import PAPER_NAMES
+from benchmarks.runs import train_and_eval
 
 NFES = (1, 2, 5, 10)
 PAPER = {  # Table I of the paper: (DTW, Jerk) at NFE 1, 2, 5, 10
@@ -112,7 +111,7 @@ def main(argv=None):
     start, runs = time.time(), {}
     with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
         futures = {pool.submit(train_and_eval, out / f"{s}-{m}-seed{args.seed}",
-                               ["--task", "lasa", "--method", m, "--shape", s, "--seed", args.seed, *extra],
+                               ["--task", "lasa", "--method", m, "--data", s, "--seed", args.seed, *extra],
                                ["--nfe", *NFES], epochs): (m, s) for m, s in jobs}
         for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
             runs[futures[future]] = future.result()[0]

@@ -1,6 +1,6 @@
 """Per-chunk inference latency at batch 1, every method at NFE 1, 2, 5 and 10, beside one bare forward.
 
-    python benchmarks/latency.py [--repeats 100] [--threads 0] [--compile]
+    python -m benchmarks.latency [--repeats 100] [--threads 0] [--compile]
 
 A chunk is the whole policy call: an observation stack in (numpy), normalisation, encoding, the
 sampler's start, `nfe` network evaluations and the manifold maps, an action chunk on the manifold out
@@ -14,20 +14,17 @@ with Diffusion Policy's widths (256, 512, 1024), for reference. --compile adds t
 """
 import dataclasses
 import functools
-import pathlib
 import statistics
-import sys
 import time
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
-import cli  # noqa: E402
-from manifolds import Euclidean, Power, Product, Sphere, make_prior  # noqa: E402
-from policy import METHODS, PAPER_NAMES, Normalizer, Policy, build_net, make_method  # noqa: E402
-from train import NetArgs  # noqa: E402
+import cli
+from manifolds import Euclidean, Power, Product, Sphere, make_prior
+from policy import METHODS, PAPER_NAMES, Normalizer, Policy, build_net, make_method
+from train import NetArgs
 
 NFES = (1, 2, 5, 10)
 KITCHEN = Product(Euclidean(3), Sphere(3), Euclidean(2))

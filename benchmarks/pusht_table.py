@@ -1,8 +1,8 @@
 """Table II of the paper: spherical Push-T, coverage score (%) at NFE 1, 2, 5 and 10.
 
-    python benchmarks/pusht_table.py [--quick] [--jobs N] [--episodes 50] [--out runs/pusht_table]
+    python -m benchmarks.pusht_table [--quick] [--jobs N] [--episodes 50] [--out runs/pusht_table]
 
-Generates the expert demonstrations if the dataset file is missing (envs/pusht_expert.py), trains
+Generates the expert demonstrations if the dataset file is missing (python -m envs.pusht_expert), trains
 rdp-eps, rdp-x, rfmp, rmfp-v and rmfp-x1 on them with train.py (seeded; finished runs are kept and
 unfinished ones resume from their checkpoint), evaluates every run with eval.py on the 50 evaluation
 episodes and prints the table beside the paper's numbers, with the expert's own coverage score on the
@@ -21,13 +21,12 @@ import time
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
-import cli  # noqa: E402
-from envs import pusht  # noqa: E402
-from envs.pusht_expert import expert_episode, generate  # noqa: E402
-from policy import PAPER_NAMES  # noqa: E402
-from runs import train_and_eval  # noqa: E402
+import cli
+from envs import pusht
+from envs.pusht_expert import expert_episode, generate
+from policy import PAPER_NAMES
+from benchmarks.runs import train_and_eval
 
 NFES = (1, 2, 5, 10)
 PAPER = {  # Table II of the paper: coverage (%) at NFE 1, 2, 5, 10
@@ -91,7 +90,7 @@ def main(argv=None):
     runs, times = {}, {}
     with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
         futures = {pool.submit(train_and_eval, out / f"{m}-seed{args.seed}",
-                               ["--task", "pusht", "--method", m, "--pusht-data", args.data, "--seed", args.seed, *extra],
+                               ["--task", "pusht", "--method", m, "--data", args.data, "--seed", args.seed, *extra],
                                ["--nfe", *NFES, "--episodes", args.episodes], epochs): m for m in order}
         for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
             method = futures[future]

@@ -1,9 +1,9 @@
 """Tables IV and V of the paper: Robomimic Tool Hang (IV) and Transport (V), success rate (%) at NFE 1, 2, 5 and 10.
 
-    python benchmarks/robomimic_table.py --task transport|toolhang [--episodes 50] [--demos 50] [--jobs N]
+    python -m benchmarks.robomimic_table --task transport|toolhang [--episodes 50] [--demos 50] [--jobs N]
         [--out runs/<task>_table] [-- extra train.py options]
 
-Records the scripted expert's demonstrations if the dataset file is missing (envs/robomimic_expert.py; --data
+Records the scripted expert's demonstrations if the dataset file is missing (python -m envs.robomimic_expert; --data
 takes robomimic's own hdf5 instead), trains dp, rfmp, rmfp-v and rmfp-x1 on them with train.py (seeded; finished
 runs are kept, unfinished ones resume), evaluates every run with eval.py on the evaluation episodes (seeds
 100000 + i, 700 steps) and prints the table beside the paper's numbers, with the expert's success rate on its
@@ -21,12 +21,11 @@ import time
 import h5py
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
-import cli  # noqa: E402
-from envs import robomimic  # noqa: E402
-from policy import PAPER_NAMES  # noqa: E402
-from runs import train_and_eval  # noqa: E402
+import cli
+from envs import robomimic
+from policy import PAPER_NAMES
+from benchmarks.runs import train_and_eval
 
 NFES = (1, 2, 5, 10)
 PAPER = {  # success rate (%) at NFE 1, 2, 5, 10
@@ -96,8 +95,8 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     split = argv.index("--") if "--" in argv else len(argv)
     args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
-    if args.task not in robomimic.TASKS:
-        raise SystemExit(f"--task must be one of {', '.join(robomimic.TASKS)}, got {args.task!r}")
+    if args.task not in robomimic.ROBOSUITE:
+        raise SystemExit(f"--task must be one of {', '.join(robomimic.ROBOSUITE)}, got {args.task!r}")
     epochs = args.epochs or robomimic.EPOCHS
     data = ROOT / (args.data or robomimic.default_data(args.task))
     start = time.time()
@@ -109,7 +108,7 @@ def main(argv=None):
     runs, times = {}, {}
     with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
         futures = {pool.submit(train_and_eval, out / f"{m}-seed{args.seed}",
-                               ["--task", args.task, "--method", m, "--robomimic-data", data, "--seed", args.seed, *extra],
+                               ["--task", args.task, "--method", m, "--data", data, "--seed", args.seed, *extra],
                                ["--nfe", *NFES, "--episodes", args.episodes, "--horizon", args.horizon], epochs): m
                    for m in order}
         for i, future in enumerate(concurrent.futures.as_completed(futures), 1):

@@ -1,26 +1,23 @@
 """Wall time of one training step of every method at the same batch and network, with the ratio to RFMP.
 
-    python benchmarks/train_step.py [--batch-size 64] [--repeats 30] [--threads 0]
+    python -m benchmarks.train_step [--batch-size 64] [--repeats 30] [--threads 0]
 
 One step is what train.py does per batch: draw the randomness, encode, the method's loss (RMFP: the
-lean form of Algorithm 1, and the plain one beside it), backward, AdamW step. LASA's data shapes and
+lean form of Algorithm 1, whose line-by-line form is the oracle of tests/test_rmfp.py), backward, AdamW step. LASA's data shapes and
 train.py's default network; medians over --repeats steps after a warm-up, all in one run, the
 methods taking turns step by step so that drift of the machine hits all alike.
 """
 import dataclasses
-import pathlib
 import statistics
-import sys
 import time
 
 import torch
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
-import cli  # noqa: E402
-from manifolds import Power, Sphere, make_prior  # noqa: E402
-from policy import METHODS, PAPER_NAMES, build_net, make_method  # noqa: E402
-from train import NetArgs  # noqa: E402
+import cli
+from manifolds import Power, Sphere, make_prior
+from policy import METHODS, PAPER_NAMES, build_net, make_method
+from train import NetArgs
 
 
 @dataclasses.dataclass
@@ -33,7 +30,7 @@ class Args:
     """torch CPU threads (0: torch's default)"""
 
 
-def make_step(name, args, plain=False, horizon=16):
+def make_step(name, args, horizon=16):
     """One training step of a method, as a closure over its own network, optimiser and batch."""
     torch.manual_seed(0)
     A = Sphere(2)
@@ -45,12 +42,11 @@ def make_step(name, args, plain=False, horizon=16):
     prior = make_prior(A, sphere="hemi", means=[center])
     obs = torch.randn(args.batch_size, 2, 3)
     a1 = A.proj(torch.randn(args.batch_size, horizon, 3) + center)
-    loss_fn = method.algorithm_1 if plain else method.loss
 
     def step():
         a0 = method.initial_point(prior, (args.batch_size, horizon))
         draws = method.draw(a1.shape)
-        loss, _ = loss_fn(net, a0, a1, net.encode(obs), draws)
+        loss, _ = method.loss(net, a0, a1, net.encode(obs), draws)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -78,7 +74,6 @@ def main(argv=None):
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch {args.batch_size}, "
           f"UNet widths {NetArgs().down_dims}; median of {args.repeats} steps")
     steps = {PAPER_NAMES[name]: make_step(name, args) for name in METHODS}
-    steps.update({f"{PAPER_NAMES[name]} plain": make_step(name, args, plain=True) for name in ("rmfp-v", "rmfp-x1")})
     ms = medians_ms(steps, args.repeats)
     print(f"{'method':<14}| {'ms / step':>9} | vs RFM")
     for label, t in ms.items():

@@ -204,7 +204,7 @@ def load_demonstrations(path):
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no Franka Kitchen demonstrations at {path}; generate them with "
-                                f"python envs/kitchen_expert.py --out {path}")
+                                f"python -m envs.kitchen_expert --out {path}")
     try:
         with h5py.File(path, "r") as h5:
             flat = "observations" in h5 and not isinstance(h5["observations"], h5py.Group)

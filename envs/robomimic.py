@@ -177,7 +177,7 @@ def load_hdf5(path, obs_keys, filter_key=None):
 
     path = pathlib.Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no robomimic dataset at {path}; record one with python envs/robomimic_expert.py "
+        raise FileNotFoundError(f"no robomimic dataset at {path}; record one with python -m envs.robomimic_expert "
                                 f"--task toolhang|transport --out {path}")
     with h5py.File(path, "r") as h5:
         if "data" not in h5:

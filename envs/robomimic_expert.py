@@ -16,7 +16,6 @@ in robomimic's hdf5 layout, with only the successful episodes unless --keep-fail
 Exports: SCRIPTS, expert_episode, generate, record_default, Args, main.
 """
 import dataclasses
-import pathlib
 import time
 
 import numpy as np

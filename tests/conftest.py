@@ -1,4 +1,6 @@
-"""The project's scripts as their users run them, for the tests: `python SCRIPT ARGS` in the repository root."""
+"""What the tests share: the tiny training budget and the project's scripts run as their users type them
+(`python SCRIPT ARGS` or `python -m MODULE ARGS` in the repository root). Test files import them:
+`from conftest import TINY, run`."""
 import pathlib
 import subprocess
 import sys

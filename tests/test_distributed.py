@@ -1,20 +1,18 @@
 """train.py under torchrun: data-parallel training equals one process at the effective batch; resume works."""
-import pathlib
 import subprocess
 import sys
 
 import torch
 
 import policy
+from conftest import ROOT, TINY
 
-ROOT = pathlib.Path(__file__).parent.parent
-TINY = ["--task", "lasa", "--shape", "CShape", "--method", "rmfp-x1", "--down-dims", "8", "16", "--time-embed-dim", "8",
-        "--n-groups", "4", "--warmup-steps", "5", "--threads", "1", "--epochs", "1"]
+LASA = ["--task", "lasa", "--data", "CShape", "--method", "rmfp-x1", *TINY, "--epochs", "1"]
 
 
 def train(*args, processes=1):
     launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={processes}"]
-    command = (launcher if processes > 1 else [sys.executable]) + ["train.py", *TINY, *args]
+    command = (launcher if processes > 1 else [sys.executable]) + ["train.py", *LASA, *args]
     result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     return result

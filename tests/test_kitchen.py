@@ -4,17 +4,17 @@ loaders on files written here, the expert and its generator's file, the evaluati
 import json
 import os
 import pathlib
-import types
 
 import h5py
 import numpy as np
 import pytest
 import torch
 
+import envs
 from envs import kitchen
 from envs.kitchen_control import REST, PoseController, quat_conjugate, quat_multiply, rotvec
 from envs.kitchen_expert import about_axis, expert_episode, generate
-from scripts import TINY, run
+from conftest import TINY, run
 
 
 
@@ -158,7 +158,7 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
         h5["observations"] = flat
     with pytest.raises(ValueError, match="broken.hdf5 has no 'actions'"):
         kitchen.load_demonstrations(tmp_path / "broken.hdf5")
-    with pytest.raises(FileNotFoundError, match="python envs/kitchen_expert.py --out"):
+    with pytest.raises(FileNotFoundError, match="python -m envs.kitchen_expert --out"):
         kitchen.load_demonstrations(tmp_path / "missing.hdf5")
 
 
@@ -205,13 +205,13 @@ def test_evaluate_runs_the_episodes_in_lock_step():
         action = kitchen.to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]), obs[:, -1, 7:9])
         return np.repeat(action[:, None], kitchen.Tp, 1)
 
-    scores = kitchen.evaluate(hold, types.SimpleNamespace(episodes=2))
+    scores = kitchen.evaluate(hold, envs.load("kitchen").options(episodes=2))
     assert scores["per_episode"] == [0, 0] and scores["success"] == 0.0 and scores["subtasks"] == 0.0
     assert shapes[0] == (2, 2, 30) and len(shapes) == 280 // 8
 
 
 def test_train_then_eval_on_kitchen(tmp_path, demos):
-    run("train.py", "--task", "kitchen", "--method", "rmfp-x1", "--prior", "uni", "--kitchen-data", str(demos[0]),
+    run("train.py", "--task", "kitchen", "--method", "rmfp-x1", "--prior", "uni", "--data", str(demos[0]),
         "--max-steps", "3", *TINY, "--out", str(tmp_path))
     checkpoint = torch.load(tmp_path / "ckpt.pt", weights_only=True)
     assert checkpoint["manifold"] == "Product(Euclidean(3), Sphere(3), Euclidean(2))"
@@ -225,7 +225,7 @@ def test_train_then_eval_on_kitchen(tmp_path, demos):
 
 
 def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos):
-    out = run("benchmarks/kitchen_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
+    out = run("-m", "benchmarks.kitchen_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
               "--data", str(demos[0]), "--epochs", "1", "--episodes", "1", "--expert-episodes", "0", "--nfe", "1",
               "--", *TINY, "--max-steps", "2").stdout
     assert "Table III" in out and "RFM-hemi" in out and "(20.6)" in out and "Expert" in out
@@ -236,7 +236,7 @@ def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos):
     # asked for another NFE, the trained run is evaluated again, not retrained
     ckpt = tmp_path / "table" / "rfmp-hemi-seed0" / "ckpt.pt"
     written = ckpt.stat().st_mtime_ns
-    run("benchmarks/kitchen_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
+    run("-m", "benchmarks.kitchen_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
         "--data", str(demos[0]), "--epochs", "1", "--episodes", "1", "--expert-episodes", "0", "--nfe", "1", "2",
         "--", *TINY, "--max-steps", "2")
     table = json.loads((tmp_path / "table" / "table.json").read_text())

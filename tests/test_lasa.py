@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+import envs
 from envs import lasa
 
 
@@ -84,4 +85,4 @@ def test_rollout_with_the_demonstrations_as_policy_reproduces_them():
     paths = lasa.rollout(oracle, demos[:, 0])
     assert paths.shape == (7, 200, 3) and len(calls) == 25  # 199 new points, 8 per chunk
     np.testing.assert_array_equal(paths, demos)
-    assert lasa.evaluate(oracle, type("A", (), {"shape": "GShape"}))["dtw"] == 0.0
+    assert lasa.evaluate(oracle, envs.load("lasa").options(data="GShape"))["dtw"] == 0.0

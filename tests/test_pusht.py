@@ -1,14 +1,14 @@
 """envs/pusht.py and envs/pusht_expert.py: coverage against hand-computed overlaps, the S^2 map, determinism,
 the replay loader on Diffusion Policy's layout, the generator's file, the expert, and the evaluation loop."""
 import json
-import types
 
 import numpy as np
 import pytest
 
+import envs
 from envs import pusht
 from envs.pusht_expert import expert_episode, generate
-from scripts import TINY, run
+from conftest import TINY, run
 
 
 
@@ -83,16 +83,8 @@ def test_image_observation_shows_the_goal_and_an_unknown_kind_is_refused_by_name
     gx, gy = (pusht.to_world(pusht.GOAL_POSE, np.array([0.0, 45.0])) * 96 / 512).astype(int)
     assert tuple(obs["image"][gy, gx]) == (144, 238, 144)  # green goal at its centre of gravity
     assert tuple(obs["image"][int(60 * 96 / 512), int(60 * 96 / 512)]) == (65, 105, 225)  # blue agent
-    with pytest.raises(ValueError, match="pusht_obs must be 'state' or 'image'"):
-        pusht.training_data(types.SimpleNamespace(pusht_obs="rgbd", pusht_data="x.npz"))
-
-
-def test_windows_pad_within_each_episode():
-    obs = np.arange(7, dtype=float)[:, None]  # step k observes k
-    o, a = pusht.windows(obs, obs * 10, np.array([3, 7]), obs_horizon=2, horizon=3)
-    np.testing.assert_array_equal(o[:, :, 0], [[0, 0], [0, 1], [1, 2], [3, 3], [3, 4], [4, 5], [5, 6]])
-    np.testing.assert_array_equal(a[:, :, 0], [[0, 10, 20], [10, 20, 20], [20, 20, 20], [30, 40, 50],
-                                               [40, 50, 60], [50, 60, 60], [60, 60, 60]])
+    with pytest.raises(ValueError, match="--obs must be one of state, image on pusht, got 'rgbd'"):
+        envs.load("pusht").options(obs="rgbd")
 
 
 def test_zarr_loader_reads_diffusion_policys_layout(tmp_path):
@@ -108,14 +100,14 @@ def test_zarr_loader_reads_diffusion_policys_layout(tmp_path):
     np.testing.assert_allclose(data["state"], state.astype(np.float32))
     np.testing.assert_allclose(data["action"], action.astype(np.float32))
     np.testing.assert_array_equal(data["episode_ends"], [4, 9])
-    obs, chunks = pusht.training_data(types.SimpleNamespace(pusht_data=str(tmp_path / "replay.zarr")))
+    obs, chunks = pusht.training_data(envs.load("pusht").options(data=str(tmp_path / "replay.zarr")))
     assert obs.shape == (9, 2, 20) and chunks.shape == (9, 16, 3)
     np.testing.assert_allclose(pusht.to_plane(chunks[4, 0]), action[4].astype(np.float32), atol=1e-9)  # a new episode
     broken = zarr.open_group(str(tmp_path / "broken.zarr"), mode="w", zarr_format=2)
     broken.create_array("data/state", data=state)
     with pytest.raises(ValueError, match="broken.zarr has no 'data/action'"):
         pusht.load_replay(tmp_path / "broken.zarr")
-    with pytest.raises(FileNotFoundError, match="python envs/pusht_expert.py --out"):
+    with pytest.raises(FileNotFoundError, match="python -m envs.pusht_expert --out"):
         pusht.load_replay(tmp_path / "missing.npz")
 
 
@@ -157,7 +149,7 @@ def test_evaluate_runs_the_episodes_in_lock_step():
         shapes.append(obs.shape)
         return np.repeat(pusht.to_sphere(obs[:, -1, 18:20])[:, None], pusht.Tp, 1)
 
-    scores = pusht.evaluate(stay, types.SimpleNamespace(episodes=3))
+    scores = pusht.evaluate(stay, envs.load("pusht").options(episodes=3))
     initial = [pusht.reward_of(pusht.PushTEnv().reset(seed=pusht.EVAL_SEED + i)[1]["coverage"]) for i in range(3)]
     assert scores["per_episode"] == pytest.approx(initial, abs=1e-3)
     assert scores["coverage"] == pytest.approx(100 * np.mean(scores["per_episode"]))
@@ -172,7 +164,7 @@ def demos(tmp_path_factory):
 
 
 def test_train_then_eval_on_pusht(tmp_path, demos):
-    run("train.py", "--task", "pusht", "--method", "rmfp-v", "--pusht-data", str(demos), "--max-steps", "3",
+    run("train.py", "--task", "pusht", "--method", "rmfp-v", "--data", str(demos), "--max-steps", "3",
         *TINY, "--out", str(tmp_path))
     out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "2", "--episodes", "2",
               "--threads", "1").stdout
@@ -184,7 +176,7 @@ def test_train_then_eval_on_pusht(tmp_path, demos):
 
 
 def test_pusht_table_benchmark_runs_end_to_end(tmp_path, demos):
-    out = run("benchmarks/pusht_table.py", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--data", str(demos),
+    out = run("-m", "benchmarks.pusht_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--data", str(demos),
               "--epochs", "1", "--episodes", "2", "--jobs", "1", "--", *TINY, "--max-steps", "2").stdout
     assert "Table II" in out and "RFM " in out and "(67.9)" in out and "(84.7)" in out and "Expert" in out
     table = json.loads((tmp_path / "table" / "table.json").read_text())
@@ -193,8 +185,8 @@ def test_pusht_table_benchmark_runs_end_to_end(tmp_path, demos):
 
 
 def test_image_training_data_are_the_frames_of_the_recorded_states(demos):
-    obs, chunks = pusht.training_data(types.SimpleNamespace(pusht_obs="image", pusht_data=str(demos)))
-    states_obs, state_chunks = pusht.training_data(types.SimpleNamespace(pusht_obs="state", pusht_data=str(demos)))
+    obs, chunks = pusht.training_data(envs.load("pusht").options(data=str(demos), obs="image"))
+    states_obs, state_chunks = pusht.training_data(envs.load("pusht").options(data=str(demos)))
     data = pusht.load_replay(demos)
     np.testing.assert_array_equal(chunks, state_chunks)
     assert obs["image"].shape == (len(chunks), 2, 96, 96, 3) and obs["image"].dtype == np.uint8
@@ -205,7 +197,7 @@ def test_image_training_data_are_the_frames_of_the_recorded_states(demos):
 
 
 def test_train_then_eval_on_pusht_images(tmp_path, demos):
-    run("train.py", "--task", "pusht", "--pusht-obs", "image", "--method", "rmfp-x1", "--pusht-data", str(demos),
+    run("train.py", "--task", "pusht", "--obs", "image", "--method", "rmfp-x1", "--data", str(demos),
         "--max-steps", "2", "--batch-size", "4", *TINY, "--out", str(tmp_path))
     out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "2", "--threads", "1").stdout
     assert "(pusht, step 2)" in out and "RMF-x1" in out

@@ -6,7 +6,7 @@ from analytic import ExactNet, GaussianFlow, SphereRotation, random_point
 
 import rfmp
 from manifolds import Euclidean, Power, Product, Sphere
-from nets import PolicyNet, StateEncoder
+from nets import ConditionalUnet1D, PolicyNet, StateEncoder
 
 
 class ConstantNet(torch.nn.Module):
@@ -16,6 +16,8 @@ class ConstantNet(torch.nn.Module):
 
     def forward(self, a, times, cond):
         return self.value.expand_as(a)
+
+F64 = torch.float64
 
 
 def test_eq_1_rcfm():
@@ -93,3 +95,24 @@ def test_samples_on_manifold_at_every_nfe():
     for nfe in (1, 2, 5, 10):
         a1 = rfmp.RFMP(M).sample(net, a0, cond, nfe)
         assert (a1[..., 3:7].norm(dim=-1) - 1).abs().max() < 1e-5
+
+
+def unet(n_times, dim):
+    torch.manual_seed(0)
+    return ConditionalUnet1D(dim, 0, n_times, down_dims=(8, 16), time_embed_dim=8, n_groups=4).double()
+
+
+def test_euclidean_reduction_is_flow_matching():
+    """RFMP's regression target is a1 - a0 at a_s = (1 - s) a0 + s a1, and its sampler is Euler's a += v / K."""
+    M, net = Power(Euclidean(14), 16), unet(1, 14)
+    gen = torch.Generator().manual_seed(1)
+    a0, a1 = torch.randn(4, 16, 14, dtype=F64, generator=gen), torch.randn(4, 16, 14, dtype=F64, generator=gen)
+    s = torch.rand(4, dtype=F64, generator=gen)
+    a_s = (1 - s[:, None, None]) * a0 + s[:, None, None] * a1
+    by_hand = ((net(a_s, (s,), None) - (a1 - a0)) ** 2).sum((1, 2)).mean()
+    torch.testing.assert_close(rfmp.rcfm_loss(net, M, a0, a1, None, s), by_hand)
+    for nfe in (1, 2, 5, 10):
+        a = a0.clone()
+        for k in range(nfe):
+            a = a + net(a, (torch.full((4,), k / nfe, dtype=F64),), None) / nfe
+        torch.testing.assert_close(rfmp.RFMP(M).sample(net, a0, None, nfe), a, rtol=1e-10, atol=1e-10)

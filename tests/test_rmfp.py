@@ -8,7 +8,7 @@ from analytic import ExactNet, GaussianFlow, SphereRotation, random_point, rando
 
 import rmfp
 from manifolds import Euclidean, Power, Product, Sphere, as_time
-from nets import PolicyNet, StateEncoder
+from nets import ConditionalUnet1D, PolicyNet, StateEncoder
 from test_manifolds import ks_uniform
 
 F64 = torch.float64
@@ -227,6 +227,21 @@ class Counting(torch.nn.Module):
         return out
 
 
+def algorithm_1(method, net, a0, a1, cond, draws):
+    """Algorithm 1 line by line, the oracle of RMFP.loss: a0 ~ rho_0, a1 demonstrated chunks (B, Tp, D),
+    cond = enc_theta(o)."""
+    M, head, s_anchor, s, r, t = method.manifold, method.head, draws["s_anchor"], draws["s"], draws["r"], draws["t"]
+    # anchor term
+    a_anchor, da_anchor = M.geodesic(a0, a1, as_time(s_anchor, a0))
+    u_anchor = rmfp.u_theta(net, M, head, a_anchor, s_anchor, s_anchor, cond)
+    anchor = rmfp.anchor_loss(M, a_anchor, u_anchor, da_anchor, s_anchor, method.eps)
+    # semigroup term: two frozen legs, then the single jump that carries the gradient
+    a_s, _ = M.geodesic(a0, a1, as_time(s, a0))
+    target = rmfp.bootstrap_target(net, M, head, a_s, s, r, t, cond)
+    semi = rmfp.semigroup_loss(M, a_s, rmfp.u_theta(net, M, head, a_s, s, t, cond), target, r, method.eps)
+    return rmfp.total_loss(anchor, semi, method.lambda_anchor, method.lambda_semi), {"anchor": anchor, "semi": semi}
+
+
 @pytest.mark.parametrize("head", rmfp.HEADS)
 def test_algorithm_1(head):
     M = Power(Product(Euclidean(1), Sphere(2)), 8)
@@ -237,7 +252,7 @@ def test_algorithm_1(head):
     draws = {"s_anchor": s_anchor, "s": s, "r": r, "t": t}
     net = Counting(tiny_net(2, action_dim=4))
     method = rmfp.RMFP(M, head=head, lambda_semi=5.0)
-    loss, _ = method.algorithm_1(net, a0, a1, net.net.encode(obs), draws)
+    loss, _ = algorithm_1(method, net, a0, a1, net.net.encode(obs), draws)
     # four NFEs: the anchor at (s_a, s_a), the legs (s, r) and (r, t) without a graph, the jump (s, t)
     expected = [(s_anchor, s_anchor), (s, r), (r, t), (s, t)]
     assert len(net.calls) == 4 and all(torch.equal(c[1][0], p) and torch.equal(c[1][1], q) for c, (p, q) in zip(net.calls, expected))
@@ -275,7 +290,7 @@ def test_lean_step_equals_algorithm_1(head):
     net = Counting(tiny_net(2, action_dim=4))
     method = rmfp.RMFP(M, head=head, lambda_semi=5.0)
     draws = method.draw(a1.shape, F64)
-    plain, plain_parts = method.algorithm_1(net, a0, a1, net.net.encode(obs), draws)
+    plain, plain_parts = algorithm_1(method, net, a0, a1, net.net.encode(obs), draws)
     plain_grads = torch.autograd.grad(plain, list(net.net.parameters()))
     net.calls.clear()
     lean, lean_parts = method.loss(net, a0, a1, net.net.encode(obs), draws)
@@ -342,3 +357,35 @@ def test_x1_last_jump_shortcut_equals_the_flow_map():
             s, t = t0.expand(4), t1.expand(4)
             a = rmfp.flow_map(M, a, rmfp.u_theta(net, M, "x1", a, s, t, cond), s, t)
         torch.testing.assert_close(rmfp.sample(net, M, "x1", a0, cond, nfe), a, rtol=0, atol=1e-12)
+
+
+def unet(n_times, dim):
+    torch.manual_seed(0)
+    return ConditionalUnet1D(dim, 0, n_times, down_dims=(8, 16), time_embed_dim=8, n_groups=4).double()
+
+
+def test_euclidean_reduction_is_meanflow():
+    """The x1 head's flow map is the straight line from a towards h, the bootstrap target is the mean velocity of
+    the two legs, and K-jump sampling is a_{k+1} = a_k + (t_{k+1} - t_k) u(a_k, t_k, t_{k+1})."""
+    M, net = Power(Euclidean(14), 16), unet(2, 14)
+    gen = torch.Generator().manual_seed(2)
+    a = torch.randn(4, 16, 14, dtype=F64, generator=gen)
+    s, r, t = torch.rand(3, 4, dtype=F64, generator=gen).sort(0).values
+    col = lambda x: x[:, None, None]  # noqa: E731
+    h = net(a, (s, t), None)
+    u = rmfp.u_theta(net, M, "x1", a, s, t, None)
+    torch.testing.assert_close(u, (h - a) / col(1 - s))
+    torch.testing.assert_close(rmfp.flow_map(M, a, u, s, t), a + col((t - s) / (1 - s)) * (h - a))
+    v = rmfp.u_theta(net, M, "v", a, s, t, None)
+    torch.testing.assert_close(v, h)  # the velocity head is the network's output itself
+    for head in ("v", "x1"):
+        u_sr = rmfp.u_theta(net, M, head, a, s, r, None)
+        a_r = a + col(r - s) * u_sr
+        a_t = a_r + col(t - r) * rmfp.u_theta(net, M, head, a_r, r, t, None)
+        torch.testing.assert_close(rmfp.bootstrap_target(net, M, head, a, s, r, t, None), (a_t - a) / col(t - s))
+        for nfe in (1, 2, 5, 10):
+            x = a.clone()
+            for k in range(nfe):
+                t0, t1 = torch.full((4,), k / nfe, dtype=F64), torch.full((4,), (k + 1) / nfe, dtype=F64)
+                x = x + col(t1 - t0) * rmfp.u_theta(net, M, head, x, t0, t1, None)
+            torch.testing.assert_close(rmfp.RMFP(M, head).sample(net, a, None, nfe), x, rtol=1e-9, atol=1e-9)

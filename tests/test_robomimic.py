@@ -1,39 +1,32 @@
-"""envs/robomimic.py and envs/robomimic_expert.py: the Euclidean reductions of RFMP, RMFP and DP on the tasks' action
-manifolds, the hdf5 loader on robomimic's layout, the robosuite wrapper, the Transport and Tool Hang experts, training
+"""envs/robomimic.py and envs/robomimic_expert.py: the tasks' Euclidean action manifolds, the hdf5 loader on robomimic's layout, the robosuite wrapper, the Transport and Tool Hang experts, training
 and rollouts."""
 import json
-import types
 
 import h5py
 import numpy as np
 import pytest
 import torch
-from test_rdp import textbook_ddim
 
 import envs
-import rdp
-import rfmp
-import rmfp
 from envs import robomimic
 from manifolds import Power
-from nets import ConditionalUnet1D
-from scripts import TINY, run
+
+from conftest import TINY, run
 
 F64 = torch.float64
 OBJECT_DIM = {"toolhang": 44, "transport": 41}
 
 
+def options(task, **given):
+    return envs.load(task).options(**given)
+
+
 def chunk_manifold(task):
-    return Power(envs.load(task).ACTION_MANIFOLD, robomimic.Tp)
-
-
-def unet(n_times, dim):
-    torch.manual_seed(0)
-    return ConditionalUnet1D(dim, 0, n_times, down_dims=(8, 16), time_embed_dim=8, n_groups=4).double()
+    return Power(envs.load(task).action_manifold, robomimic.Tp)
 
 
 def test_action_manifolds_are_euclidean_so_exp_and_log_are_plus_and_minus():
-    assert envs.load("toolhang").ACTION_MANIFOLD.dim == 7 and envs.load("transport").ACTION_MANIFOLD.dim == 14
+    assert envs.load("toolhang").action_manifold.dim == 7 and envs.load("transport").action_manifold.dim == 14
     M = chunk_manifold("transport")
     gen = torch.Generator().manual_seed(0)
     a, b, v = (torch.randn(5, 16, 14, dtype=F64, generator=gen) for _ in range(3))
@@ -45,58 +38,6 @@ def test_action_manifolds_are_euclidean_so_exp_and_log_are_plus_and_minus():
     torch.testing.assert_close(speed, b - a)
     torch.testing.assert_close(M.proj(v), v)
     torch.testing.assert_close(M.proj_tangent(a, v), v)
-
-
-def test_rfmp_is_euclidean_flow_matching_on_transport():
-    """RFMP's regression target is a1 - a0 at a_s = (1 - s) a0 + s a1, and its sampler is Euler's a += v / K."""
-    M, net = chunk_manifold("transport"), unet(1, 14)
-    gen = torch.Generator().manual_seed(1)
-    a0, a1 = torch.randn(4, 16, 14, dtype=F64, generator=gen), torch.randn(4, 16, 14, dtype=F64, generator=gen)
-    s = torch.rand(4, dtype=F64, generator=gen)
-    a_s = (1 - s[:, None, None]) * a0 + s[:, None, None] * a1
-    by_hand = ((net(a_s, (s,), None) - (a1 - a0)) ** 2).sum((1, 2)).mean()
-    torch.testing.assert_close(rfmp.rcfm_loss(net, M, a0, a1, None, s), by_hand)
-    for nfe in (1, 2, 5, 10):
-        a = a0.clone()
-        for k in range(nfe):
-            a = a + net(a, (torch.full((4,), k / nfe, dtype=F64),), None) / nfe
-        torch.testing.assert_close(rfmp.RFMP(M).sample(net, a0, None, nfe), a, rtol=1e-10, atol=1e-10)
-
-
-def test_rmfp_is_euclidean_meanflow_on_transport():
-    """The x1 head's flow map is the straight line from a towards h, the bootstrap target is the mean velocity of
-    the two legs, and K-jump sampling is a_{k+1} = a_k + (t_{k+1} - t_k) u(a_k, t_k, t_{k+1})."""
-    M, net = chunk_manifold("transport"), unet(2, 14)
-    gen = torch.Generator().manual_seed(2)
-    a = torch.randn(4, 16, 14, dtype=F64, generator=gen)
-    s, r, t = torch.rand(3, 4, dtype=F64, generator=gen).sort(0).values
-    col = lambda x: x[:, None, None]  # noqa: E731
-    h = net(a, (s, t), None)
-    u = rmfp.u_theta(net, M, "x1", a, s, t, None)
-    torch.testing.assert_close(u, (h - a) / col(1 - s))
-    torch.testing.assert_close(rmfp.flow_map(M, a, u, s, t), a + col((t - s) / (1 - s)) * (h - a))
-    v = rmfp.u_theta(net, M, "v", a, s, t, None)
-    torch.testing.assert_close(v, h)  # the velocity head is the network's output itself
-    for head in ("v", "x1"):
-        u_sr = rmfp.u_theta(net, M, head, a, s, r, None)
-        a_r = a + col(r - s) * u_sr
-        a_t = a_r + col(t - r) * rmfp.u_theta(net, M, head, a_r, r, t, None)
-        torch.testing.assert_close(rmfp.bootstrap_target(net, M, head, a, s, r, t, None), (a_t - a) / col(t - s))
-        for nfe in (1, 2, 5, 10):
-            x = a.clone()
-            for k in range(nfe):
-                t0, t1 = torch.full((4,), k / nfe, dtype=F64), torch.full((4,), (k + 1) / nfe, dtype=F64)
-                x = x + col(t1 - t0) * rmfp.u_theta(net, M, head, x, t0, t1, None)
-            torch.testing.assert_close(rmfp.RMFP(M, head).sample(net, a, None, nfe), x, rtol=1e-9, atol=1e-9)
-
-
-def test_dp_is_textbook_ddim_on_tool_hang():
-    M, net = chunk_manifold("toolhang"), unet(1, 7)
-    a0 = torch.randn(3, 16, 7, dtype=F64, generator=torch.Generator().manual_seed(3))
-    dp = rdp.DP(M)
-    for nfe in (1, 2, 5, 10):
-        reference = textbook_ddim(net, a0, rdp.sampling_levels(nfe), dp.abar)
-        torch.testing.assert_close(dp.sample(net, a0, None, nfe), reference, rtol=1e-9, atol=1e-9)
 
 
 def synthetic_demos(task, lengths, seed=0, image=None):
@@ -111,7 +52,7 @@ def synthetic_demos(task, lengths, seed=0, image=None):
         if image:
             obs[image] = rng.integers(0, 256, (n, 8, 8, 3), dtype=np.uint8)
         demos.append({"obs": obs, "next_obs": {k: np.roll(v, -1, 0) for k, v in obs.items()},
-                      "actions": rng.uniform(-1, 1, (n, 7 * robomimic.TASKS[task]["arms"])),
+                      "actions": rng.uniform(-1, 1, (n, 7 * robomimic.ROBOSUITE[task]["arms"])),
                       "rewards": np.zeros(n), "dones": np.eye(n)[-1], "states": rng.normal(size=(n, 5))})
     return demos
 
@@ -166,7 +107,7 @@ def test_loader_reads_robomimics_own_layout_and_names_what_is_wrong(tmp_path):
         h5.create_group("other")
     with pytest.raises(ValueError, match="empty.hdf5 has no 'data' group"):
         robomimic.load_hdf5(tmp_path / "empty.hdf5", [])
-    with pytest.raises(FileNotFoundError, match="python envs/robomimic_expert.py"):
+    with pytest.raises(FileNotFoundError, match="python -m envs.robomimic_expert"):
         robomimic.load_hdf5(tmp_path / "missing.hdf5", [])
 
 
@@ -174,7 +115,7 @@ def test_training_data_windows_stay_inside_each_demo(tmp_path):
     path = tmp_path / "demos.hdf5"
     demos = synthetic_demos("transport", [3, 4])
     robomimic.write_hdf5(path, demos, {})
-    obs, chunks = robomimic.training_data(types.SimpleNamespace(task="transport", robomimic_data=str(path)))
+    obs, chunks = robomimic.training_data("transport", options("transport", data=str(path)))
     d = 2 * 9 + OBJECT_DIM["transport"]
     assert obs.shape == (7, 2, d) and chunks.shape == (7, 16, 14)
     first_object = 2 * 9  # the object keys follow the two arms' 9 numbers each
@@ -189,15 +130,15 @@ def test_training_data_windows_stay_inside_each_demo(tmp_path):
     for demo in with_images:
         demo["obs"].update({k: demo["obs"][cams[0]][..., ::-1].copy() for k in cams[1:]})
     robomimic.write_hdf5(tmp_path / "images.hdf5", with_images, {})
-    views, _ = robomimic.training_data(types.SimpleNamespace(task="transport", robomimic_obs="image",
-                                                             robomimic_data=str(tmp_path / "images.hdf5")))
+    views, _ = robomimic.training_data("transport", options("transport", data=str(tmp_path / "images.hdf5"),
+                                                            obs="image"))
     assert set(views) == {"state", *cams} and views["state"].shape == (7, 2, d)
     assert views[cams[2]].shape == (7, 2, 8, 8, 3) and views[cams[2]].dtype == np.uint8
     np.testing.assert_array_equal(views[cams[0]][4, 0], with_images[1]["obs"][cams[0]][0])
     with pytest.raises(ValueError, match="actions have 14 dimensions, toolhang has 7"):
-        robomimic.training_data(types.SimpleNamespace(task="toolhang", robomimic_data=str(path)))
-    with pytest.raises(ValueError, match="robomimic_obs must be state or image"):
-        robomimic.training_data(types.SimpleNamespace(task="transport", robomimic_data=str(path), robomimic_obs="rgb"))
+        envs.load("toolhang").training_data(options("toolhang", data=str(path)))
+    with pytest.raises(ValueError, match="--obs must be one of state, image on transport, got 'rgb'"):
+        options("transport", data=str(path), obs="rgb")
 
 
 @pytest.fixture(scope="module")
@@ -292,7 +233,7 @@ def test_evaluate_runs_the_episodes_in_lock_step():
         chunk[..., 6] = -1
         return chunk
 
-    scores = robomimic.evaluate(still, types.SimpleNamespace(task="toolhang", episodes=3, batch=2, horizon=20))
+    scores = robomimic.evaluate("toolhang", still, options("toolhang", episodes=3, horizon=20), batch=2)
     assert scores == {"success": 0.0, "per_episode": [0, 0, 0], "steps": [20, 20, 20],
                       "stages": {"frame in stand": 0.0}}
     assert shapes == [(2, 2, 53)] * 3 + [(1, 2, 53)] * 3  # ceil(20 / Ta) chunks per batch of episodes
@@ -301,11 +242,11 @@ def test_evaluate_runs_the_episodes_in_lock_step():
 
 
 def test_table_script_trains_and_evaluates_on_transport(tmp_path):
-    """benchmarks/robomimic_table.py runs train.py then eval.py (the commands users type) at a tiny budget."""
+    """python -m benchmarks.robomimic_table runs train.py then eval.py (the commands users type) at a tiny budget."""
     data = tmp_path / "demos.hdf5"
     robomimic.write_hdf5(data, synthetic_demos("transport", [20, 20]), robomimic.env_args("transport"),
                          {"expert_episodes": 2, "expert_successes": 2})
-    out = run("benchmarks/robomimic_table.py", "--task", "transport", "--out", str(tmp_path / "table"), "--methods",
+    out = run("-m", "benchmarks.robomimic_table", "--task", "transport", "--out", str(tmp_path / "table"), "--methods",
               "rmfp-v", "--data", str(data), "--epochs", "1", "--episodes", "1", "--horizon", "8", "--", *TINY).stdout
     assert "Table V" in out and "RMF-v " in out and "(90.0)" in out and "(92.0)" in out and "Expert" in out
     table = json.loads((tmp_path / "table" / "table.json").read_text())
@@ -317,7 +258,7 @@ def test_table_script_trains_and_evaluates_on_transport(tmp_path):
 
 
 def test_train_on_transport_cameras(tmp_path):
-    """--robomimic-obs image: the state and the four cameras of every window go through train.py to a checkpoint
+    """--obs image: the state and the four cameras of every window go through train.py to a checkpoint
     whose network has one ResNet-18 per camera, and the rebuilt policy maps such a stack to a chunk."""
     from policy import load_checkpoint, policy_from_checkpoint
 
@@ -326,11 +267,11 @@ def test_train_on_transport_cameras(tmp_path):
     for demo in demos:
         demo["obs"].update({k: demo["obs"][cams[0]] for k in cams[1:]})
     robomimic.write_hdf5(tmp_path / "images.hdf5", demos, robomimic.env_args("transport", cameras=True))
-    run("train.py", "--task", "transport", "--robomimic-obs", "image", "--method", "rfmp", "--robomimic-data",
+    run("train.py", "--task", "transport", "--obs", "image", "--method", "rfmp", "--data",
         str(tmp_path / "images.hdf5"), "--max-steps", "1", "--batch-size", "4", *TINY, "--out", str(tmp_path / "run"))
     checkpoint = load_checkpoint(tmp_path / "run" / "ckpt.pt")
     assert checkpoint["net"]["cameras"] == {k: [8, 8] for k in cams} and checkpoint["net"]["obs_dim"] == 59
-    views, _ = robomimic.training_data(types.SimpleNamespace(task="transport", robomimic_obs="image",
-                                                             robomimic_data=str(tmp_path / "images.hdf5")))
+    views, _ = robomimic.training_data("transport", options("transport", data=str(tmp_path / "images.hdf5"),
+                                                            obs="image"))
     chunk = policy_from_checkpoint(checkpoint)({k: v[:3] for k, v in views.items()}, 2)
     assert chunk.shape == (3, 16, 14) and np.isfinite(chunk).all()

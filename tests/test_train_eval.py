@@ -13,16 +13,15 @@ import torch
 import cli
 import policy
 import train
-from scripts import ROOT, run
+from conftest import ROOT, TINY, run
 
-TINY = ["--task", "lasa", "--shape", "CShape", "--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4",
-        "--batch-size", "64", "--warmup-steps", "5", "--threads", "1"]
+LASA = ["--task", "lasa", "--data", "CShape", *TINY]
 
 
 
 
 def test_train_then_eval_produce_checkpoint_json_and_png(tmp_path):
-    run("train.py", *TINY, "--method", "rmfp-v", "--epochs", "1", "--max-steps", "6", "--out", str(tmp_path))
+    run("train.py", *LASA, "--method", "rmfp-v", "--epochs", "1", "--max-steps", "6", "--out", str(tmp_path))
     ckpt = tmp_path / "ckpt.pt"
     assert ckpt.is_file() and not list(tmp_path.glob("*.tmp"))
     state = policy.load_checkpoint(ckpt)
@@ -42,7 +41,7 @@ def final_weights(folder):
 
 
 def test_killed_and_resumed_run_equals_uninterrupted_run(tmp_path):
-    args = [*TINY, "--method", "rmfp-x1", "--epochs", "3", "--checkpoint-every", "5"]
+    args = [*LASA, "--method", "rmfp-x1", "--epochs", "3", "--checkpoint-every", "5"]
     whole, broken = tmp_path / "whole", tmp_path / "broken"
     run("train.py", *args, "--out", str(whole))
     # start the same run, kill it hard once its first checkpoint exists, then resume it
@@ -65,16 +64,16 @@ def test_killed_and_resumed_run_equals_uninterrupted_run(tmp_path):
 
 
 def test_resume_accepts_a_checkpoint_older_than_an_option_only_at_its_default(tmp_path):
-    args = [*TINY, "--method", "rfmp", "--epochs", "1", "--checkpoint-every", "2"]
+    args = [*LASA, "--method", "rfmp", "--epochs", "1", "--checkpoint-every", "2"]
     run("train.py", *args, "--max-steps", "2", "--out", str(tmp_path))
     state = policy.load_checkpoint(tmp_path / "ckpt.pt")
-    del state["config"]["pusht_obs"]  # as written before that option existed
+    del state["config"]["prior_scale"]  # as written before that option existed
     policy.save_checkpoint(tmp_path / "ckpt.pt", {k: v for k, v in state.items() if k != "format"})
     run("train.py", *args, "--max-steps", "4", "--out", str(tmp_path), "--resume")
     assert policy.load_checkpoint(tmp_path / "ckpt.pt")["step"] == 4
-    result = run("train.py", *args, "--pusht-obs", "image", "--max-steps", "6", "--out", str(tmp_path), "--resume",
+    result = run("train.py", *args, "--prior-scale", "2", "--max-steps", "6", "--out", str(tmp_path), "--resume",
                  check=False)
-    assert result.returncode and "pusht_obs" in result.stderr
+    assert result.returncode and "prior_scale" in result.stderr
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
@@ -120,8 +119,8 @@ def test_command_line_comes_from_the_dataclasses():
 
 def test_lasa_table_benchmark_runs_end_to_end(tmp_path):
     out = tmp_path / "table"
-    result = run("benchmarks/lasa_table.py", "--out", str(out), "--shapes", "CShape", "--methods", "rfmp", "rmfp-v",
-                 "--epochs", "1", "--jobs", "2", "--", *TINY[4:], "--max-steps", "3")
+    result = run("-m", "benchmarks.lasa_table", "--out", str(out), "--shapes", "CShape", "--methods", "rfmp", "rmfp-v",
+                 "--epochs", "1", "--jobs", "2", "--", *LASA[4:], "--max-steps", "3")
     assert "Table I" in result.stdout and "RMF-v" in result.stdout and "(0.033)" in result.stdout
     table = json.loads((out / "table.json").read_text())
     assert set(table["table"]) == {"rfmp", "rmfp-v"} and len(table["table"]["rfmp"]) == 4
@@ -129,8 +128,8 @@ def test_lasa_table_benchmark_runs_end_to_end(tmp_path):
     # a second call keeps the finished runs instead of training them again
     ckpt = out / "CShape-rfmp-seed0" / "ckpt.pt"
     written = ckpt.stat().st_mtime_ns
-    again = run("benchmarks/lasa_table.py", "--out", str(out), "--shapes", "CShape", "--methods", "rfmp", "rmfp-v",
-                "--epochs", "1", "--", *TINY[4:], "--max-steps", "3")
+    again = run("-m", "benchmarks.lasa_table", "--out", str(out), "--shapes", "CShape", "--methods", "rfmp", "rmfp-v",
+                "--epochs", "1", "--", *LASA[4:], "--max-steps", "3")
     rows = [text.split("Table I")[1].splitlines()[1:] for text in (result.stdout, again.stdout)]
     assert rows[0] == rows[1] and ckpt.stat().st_mtime_ns == written
 
@@ -139,7 +138,7 @@ def test_lasa_table_benchmark_runs_end_to_end(tmp_path):
 def test_diffusion_methods_train_and_evaluate_by_name(tmp_path, method):
     import eval as evaluate  # the script, in process
 
-    ckpt = train.main([*TINY, "--method", method, "--epochs", "1", "--max-steps", "3", "--out", str(tmp_path)])
+    ckpt = train.main([*LASA, "--method", method, "--epochs", "1", "--max-steps", "3", "--out", str(tmp_path)])
     results = evaluate.main(["--ckpt", str(ckpt), "--nfe", "1", "2", "--threads", "1"])
     assert [r["nfe"] for r in results] == [1, 2] and all(r["dtw"] > 0 for r in results)
     state = policy.load_checkpoint(ckpt)
