@@ -7,8 +7,8 @@ Records the scripted expert's demonstrations if the dataset file is missing (pyt
 takes robomimic's own hdf5 instead), trains dp, rfmp, rmfp-v and rmfp-x1 on them with train.py (seeded; finished
 runs are kept, unfinished ones resume), evaluates every run with eval.py on the evaluation episodes (seeds
 100000 + i, 700 steps) and prints the table beside the paper's numbers, with the expert's success rate on its
-own recording as the ceiling. State observations (the paper's Transport row is from cameras and state; see the
-README). Below the table, the share of episodes that reached each stage of the task (envs/robomimic.py STAGES). Runs
+own recording as the ceiling. State observations (the paper's Transport row is from cameras and state; see
+RESULTS.md). Below the table, the share of episodes that reached each stage of the task (envs/robomimic.py STAGES). Runs
 go to --jobs parallel processes of one torch thread each. Writes table.json to the output folder.
 """
 import concurrent.futures

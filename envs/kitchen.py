@@ -4,7 +4,11 @@ FrankaKitchen-v1 (MuJoCo 3.3.7), its demonstrations and its evaluation.
 Simulator: FrankaKitchen-v1 as registered (all seven subtasks, 280 steps of 0.08 s, observation noise:
 uniform, 0.001 rad on the robot's joints and 0.0005 x the object amplitudes), headless. An episode is
 a success when at least 4 of the 7 subtasks (microwave, kettle, bottom burner, top burner, light switch,
-slide cabinet, hinge cabinet) are completed; a subtask counts once it has been completed.
+slide cabinet, hinge cabinet) are completed; a subtask is completed when its joints come within 0.3
+(Euclidean norm) of its goal, and counts once it has been. The environment resets to fixed joint positions,
+so every episode starts alike and a seed acts through the observation noise only (which also enters the
+joint action, a velocity added to the noisy joint measurement). MuJoCo 3.12 and later fail the environment's
+joint type check, hence the pin.
 
 Action manifold A = R^3 x S^3 x R^2, D = 9 (Product(Euclidean(3), Sphere(3), Euclidean(2))): the commanded
 end-effector pose and finger positions. Coordinates: u = (p - WORKSPACE_CENTRE) / WORKSPACE_SCALE for the
@@ -21,7 +25,8 @@ S^3 (the centre the wrapped-Gaussian and hemisphere priors use).
 Observations, To = 2 of them stacked: the state part of FrankaKitchen-v1's observation that D4RL's files
 also hold, 30 numbers: the robot's 9 joint positions and the objects' 21 positions (the environment's
 observation without its velocities, or D4RL's without its goal). Chunks: Tp = 16 actions, the first
-Ta = 8 executed. Evaluation: 50 episodes from seeds 100000 + i, 280 steps each (the registered limit).
+Ta = 8 executed (the paper states no observation or horizons for this task: these are ours, as on Push-T).
+Evaluation: 50 episodes from seeds 100000 + i, 280 steps each (the registered limit).
 
 Demonstrations: `load_minari` reads minari's `main_data.hdf5` (episode_N/{observations/observation,
 actions, rewards, terminations, truncations}); `load_d4rl` reads D4RL's flat kitchen hdf5 (observations
@@ -46,7 +51,7 @@ from manifolds import Euclidean, Product, Sphere, flip_to_hemisphere, frechet_me
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Product(Euclidean(3), Sphere(3), Euclidean(2))
-EPOCHS = 20  # train.py's default budget here, set by the CPU: see README, "Franka Kitchen"
+EPOCHS = 20  # train.py's default budget here, set by the CPU: see RESULTS.md, "Default budgets"
 SUBTASKS = ("microwave", "kettle", "bottom burner", "top burner", "light switch", "slide cabinet", "hinge cabinet")
 SUCCESS_SUBTASKS = 4
 WORKSPACE_CENTRE, WORKSPACE_SCALE = np.array([-0.35, 0.45, 2.2]), 0.25

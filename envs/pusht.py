@@ -19,17 +19,18 @@ mean over episodes, in %.
 Action manifold S^2: the commanded target (x, y) in pixels is centred and scaled, u = ((x, y) - 256) / 512,
 so the workspace is the square |u_i| <= 1/2, and lifted by the inverse stereographic projection from
 the south pole, p = (2 u, 1 - |u|^2) / (1 + |u|^2); back: u = (p_x, p_y) / (1 + p_z). The workspace
-maps onto a cap around the north pole of polar radius 2 atan(|u|) <= 2 atan(1 / sqrt 2) = 70.5 degrees
-(inside the upper hemisphere that the hemisphere prior covers) on which the map's conformal factor
-2 / (1 + |u|^2) varies only between 2 and 4/3. `to_plane` clips the target to the workspace.
+maps onto a cap around the north pole of polar radius 2 atan(|u|) <= 2 atan(1 / sqrt 2) = 70.5 degrees at
+its corners (53.1 at its edges' midpoints), inside the upper hemisphere that the hemisphere prior covers,
+on which the map's conformal factor 2 / (1 + |u|^2) varies only between 2 and 4/3. `to_plane` clips the target to the workspace.
 
 Observations, To = 2 of them stacked: "state" (default), 20 numbers as Diffusion Policy's low-dimensional
 Push-T: 9 block keypoints (the T's 8 corners and its centre of gravity, in pixels; theirs are 9 points
 drawn by farthest-point sampling) then the agent position; "image": {"image": 96 x 96 x 3 uint8 frame,
-"agent_pos": 2}, rendered with Pillow (no display), which the policy sees as {"state": agent positions,
+"agent_pos": 2}, rendered with Pillow (no display, and without Diffusion Policy's red cross of the last action), which the policy sees as {"state": agent positions,
 "image": frames} through one ResNet-18 (nets.VisionEncoder); training renders the frames of the
 recorded states. Chunks: Tp = 16 targets on S^2, the first Ta = 8
-executed (10 Hz, as recorded). Evaluation: 50 episodes from seeds 100000 + i, at most 300 steps each.
+executed (10 Hz, as recorded). Evaluation: 50 episodes from seeds 100000 + i, at most 300 steps each; an episode ends once its coverage passes
+0.95, which does not change a score that is a maximum of clipped rewards.
 
 Demonstrations live in one layout, Diffusion Policy's replay buffer: data/state (N, 5) = agent x, y,
 block x, y, angle; data/action (N, 2) the commanded target; data/keypoint (N, 9, 2); meta/episode_ends.
@@ -51,7 +52,7 @@ from manifolds import Sphere
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Sphere(2)
-EPOCHS = 10  # train.py's default budget here, set by the CPU: see README, "Spherical Push-T"
+EPOCHS = 10  # train.py's default budget here, set by the CPU: see RESULTS.md, "Default budgets"
 WORKSPACE, CENTRE, SCALE = 512, 256.0, 512.0
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 SUCCESS_COVERAGE = 0.95

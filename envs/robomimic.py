@@ -16,9 +16,10 @@ RDP take their Euclidean forms (tests/test_robomimic.py checks it through this m
 
 Observations, To = 2 stacked: "state" (default), robomimic's low-dimensional keys concatenated in order,
 per arm eef_pos (3), eef_quat (4, x y z w), gripper_qpos (2), then "object" (robosuite's object-state: 44 numbers
-on Tool Hang, 41 on Transport); "image" adds robomimic's cameras (offscreen rendering, uint8 frames flipped
-upright). Chunks: Tp = 16 actions, the first Ta = 8 executed. Success: robosuite's own check (Tool Hang: frame in
-the stand and tool hung on it; Transport: payload in the target bin and trash in the trash bin). Evaluation:
+on Tool Hang, 41 on Transport: 53 and 59 numbers in all); "image" adds robomimic's cameras (ROBOSUITE: Tool
+Hang's side view and wrist at 240 x 240, Transport's two shoulder and two wrist cameras at 84 x 84; offscreen
+rendering, headless with MUJOCO_GL=egl, uint8 frames flipped upright). Chunks: Tp = 16 actions, the first
+Ta = 8 executed. Success: robosuite's own check (Tool Hang: frame in the stand and tool hung on it; Transport: payload in the target bin and trash in the trash bin). Evaluation:
 50 episodes from seeds 100000 + i, at most 700 steps, success if the check holds at any step.
 
 Dataset layout: robomimic's hdf5 (h5py): group `data` with attribute `env_args` (JSON: env_name, type 1,
@@ -41,7 +42,7 @@ import envs
 from manifolds import Euclidean
 
 To, Tp, Ta = 2, 16, 8
-EPOCHS = 50  # train.py's default; see README, "Robomimic"
+EPOCHS = 50  # train.py's default; see RESULTS.md, "Default budgets"
 HORIZON, CONTROL_HZ = 700, 20
 EVAL_EPISODES, EVAL_SEED, EVAL_BATCH = 50, 100_000, 10  # EVAL_BATCH episodes run in lock step
 ARM_KEYS = ("eef_pos", "eef_quat", "gripper_qpos")
