@@ -19,8 +19,9 @@ per arm eef_pos (3), eef_quat (4, x y z w), gripper_qpos (2), then "object" (rob
 on Tool Hang, 41 on Transport: 53 and 59 numbers in all); "image" adds robomimic's cameras (ROBOSUITE: Tool
 Hang's side view and wrist at 240 x 240, Transport's two shoulder and two wrist cameras at 84 x 84; offscreen
 rendering, headless with MUJOCO_GL=egl, uint8 frames flipped upright). Chunks: Tp = 16 actions, the first
-Ta = 8 executed. Success: robosuite's own check (Tool Hang: frame in the stand and tool hung on it; Transport: payload in the target bin and trash in the trash bin). Evaluation:
-50 episodes from seeds 100000 + i, at most 700 steps, success if the check holds at any step.
+Ta = 8 executed. Success: robosuite's own check (Tool Hang: frame in the stand and tool hung on it; Transport:
+payload in the target bin and trash in the trash bin). Evaluation: 50 episodes from seeds 100000 + i, at most
+700 steps, success if the check holds at any step.
 
 Dataset layout: robomimic's hdf5 (h5py): group `data` with attribute `env_args` (JSON: env_name, type 1,
 env_kwargs that recreate the environment) and `total`; `data/demo_N` with attribute `num_samples` and datasets
