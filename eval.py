@@ -22,16 +22,16 @@ from policy import PAPER_NAMES, load_checkpoint, policy_from_checkpoint
 
 @dataclasses.dataclass
 class Args:
-    ckpt: str = ""
-    """checkpoint file; default: the newest runs/*/ckpt.pt (of --task's runs, if given)"""
-    task: str = ""
+    ckpt: str | None = None
+    """checkpoint file (default: the newest runs/*/ckpt.pt, of --task's runs if given)"""
+    task: str | None = None
     """without --ckpt: take the newest checkpoint of this task's runs (runs/<task>-*/ckpt.pt)"""
     nfe: tuple[int, ...] = (1,)
     """NFE budgets to evaluate"""
-    json: str = ""
-    """where to write the scores; default: eval.json beside the checkpoint"""
-    figure: str = ""
-    """where to save the picture; default: eval.png beside the checkpoint"""
+    json: str | None = None
+    """where to write the scores (default: eval.json beside the checkpoint)"""
+    figure: str | None = None
+    """where to save the picture (default: eval.png beside the checkpoint)"""
     seed: int = 0
     """seed of the prior samples drawn during the rollouts"""
     raw: bool = False
@@ -57,7 +57,7 @@ def main(argv=None):
     args = cli.parse(Args, argv, description=__doc__)
     if args.threads:
         torch.set_num_threads(args.threads)
-    ckpt_path = pathlib.Path(args.ckpt) if args.ckpt else newest_checkpoint(args.task)
+    ckpt_path = pathlib.Path(args.ckpt) if args.ckpt else newest_checkpoint(args.task or "")
     checkpoint = load_checkpoint(ckpt_path)
     config = checkpoint["config"]
     if args.task and config["task"] != args.task:
