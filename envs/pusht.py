@@ -7,11 +7,17 @@ Simulation (pymunk 7, gymnasium API), with Diffusion Policy's constants (Chi et 
   velocity, dv = (k_p (target - x) - k_v v) dt, k_p = 100, k_v = 20, physics at 100 Hz, control at 10 Hz;
 - the T block: mass 1, two rectangles at scale 30, a 120 x 30 bar (local y in [0, 30]) and a 30 x 90
   stem (y in [30, 120]); its centre of gravity is the mean of the two rectangles' centres, (0, 45), and
-  its moment of inertia twice the bar's, as Diffusion Policy computes them; friction 1 (Diffusion
-  Policy assigns it to the bodies, where pymunk ignores it; here it is on the shapes, so contacts have it);
-- goal pose (256, 256, pi/4); reset from np.random.RandomState(seed): agent x, y = randint(50, 450),
-  block x, y = randint(100, 400), block angle = randn() * 2 pi - pi (so a seed gives Diffusion Policy's
-  initial state); the pose is the body's origin, set angle first (their non-legacy order).
+  its moment of inertia twice the bar's, as Diffusion Policy computes them; friction 0 on every shape:
+  Diffusion Policy writes `friction = 1` on the bodies, which pymunk ignores (it reads friction from
+  shapes), so its contacts are frictionless; so, 203 of its 206 recorded human episodes replay here within
+  2e-3 px of the record at every step (with friction 1 on the shapes they drift 45 to 210 px away);
+- goal pose (256, 256, pi/4); reset(seed) draws from np.random.RandomState(seed): agent x, y =
+  randint(50, 450), block x, y = randint(100, 400), block angle = randn() * 2 pi - pi, and places them in
+  Diffusion Policy's legacy order, which its evaluation runner uses (`legacy_test: True` in its Push-T
+  configs): the block's position first, then its angle, which turns the body about its centre of gravity,
+  so the block's origin ends away from the drawn x, y (a median 61 px on seeds 100000-100049); a seed gives
+  the start of Diffusion Policy's evaluation episode of that seed. set_state(state), and reset with
+  options={"state": ...}, place a recorded state exactly: angle first, then the origin at x, y.
 Reward: coverage = area(T at its pose intersected with T at the goal) / area(T) with shapely; reward =
 clip(coverage / 0.95, 0, 1). An episode's score is its maximum reward; a policy's coverage score is the
 mean over episodes, in %.
@@ -23,19 +29,24 @@ maps onto a cap around the north pole of polar radius 2 atan(|u|) <= 2 atan(1 / 
 its corners (53.1 at its edges' midpoints), inside the upper hemisphere that the hemisphere prior covers,
 on which the map's conformal factor 2 / (1 + |u|^2) varies only between 2 and 4/3. `to_plane` clips the target to the workspace.
 
-Observations, To = 2 of them stacked: "state" (default), 20 numbers as Diffusion Policy's low-dimensional
-Push-T: 9 block keypoints (the T's 8 corners and its centre of gravity, in pixels; theirs are 9 points
-drawn by farthest-point sampling) then the agent position; "image": {"image": 96 x 96 x 3 uint8 frame,
+Observations, To = 2 of them stacked: "state" (default), Diffusion Policy's low-dimensional Push-T
+observation, 20 numbers: its 9 block keypoints (in pixels, flattened x, y) then the agent position. The
+keypoints are the 9 block-frame points that its keypoint manager draws once by farthest-point sampling
+of the rendered T (seed 0, plus a uniform shift below 1 px); KEYPOINTS holds them as recovered from the
+recorded file, R(-angle) (data/keypoint - block position), the same at every one of its 25,650 steps to a
+median 1.5e-5 px (99% of steps within 0.04 px); "image": {"image": 96 x 96 x 3 uint8 frame,
 "agent_pos": 2}, rendered with Pillow (no display, and without Diffusion Policy's red cross of the last action), which the policy sees as {"state": agent positions,
 "image": frames} through one ResNet-18 (nets.VisionEncoder); training renders the frames of the
 recorded states. Chunks: Tp = 16 targets on S^2, the first Ta = 8
-executed (10 Hz, as recorded). Evaluation: 50 episodes from seeds 100000 + i, at most 300 steps each; an episode ends once its coverage passes
+executed (10 Hz, as recorded). Evaluation as Diffusion Policy's runner (test_start_seed 100000, n_test 50,
+max_steps 300): 50 episodes from seeds 100000 + i, at most 300 steps each; an episode ends once its coverage passes
 0.95, which does not change a score that is a maximum of clipped rewards.
 
 Demonstrations live in one layout, Diffusion Policy's replay buffer: data/state (N, 5) = agent x, y,
 block x, y, angle; data/action (N, 2) the commanded target; data/keypoint (N, 9, 2); meta/episode_ends.
-`load_replay` reads their pusht_cchi_v7_replay.zarr or our generated .npz (python -m envs.pusht_expert writes
-it; the default --data, data/pusht_expert.npz, is recorded on first use).
+`load_replay` reads their pusht_cchi_v7_replay.zarr (the 206 human demonstrations the paper trains on:
+a zarr folder, or the same zipped as .zarr.zip) or our scripted expert's .npz (python -m envs.pusht_expert
+writes it; the default --data, data/pusht_expert.npz, the offline fallback, is recorded on first use).
 
 Exports: TASKS (the "pusht" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, GOAL_POSE, to_sphere, to_plane, tee_polygon,
 keypoints, coverage, PushTEnv, load_replay, render_states, training_data, evaluate, table, render_state, save_figure.
@@ -52,7 +63,7 @@ from manifolds import Sphere
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Sphere(2)
-EPOCHS = 10  # train.py's default budget here, set by the CPU: see RESULTS.md, "Default budgets"
+EPOCHS = 20  # train.py's default budget here, set by the CPU: see RESULTS.md, "Default budgets"
 WORKSPACE, CENTRE, SCALE = 512, 256.0, 512.0
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 SUCCESS_COVERAGE = 0.95
@@ -62,7 +73,9 @@ BAR = ((-60.0, 0.0), (60.0, 0.0), (60.0, 30.0), (-60.0, 30.0))  # 120 x 30 at sc
 STEM = ((-15.0, 30.0), (15.0, 30.0), (15.0, 120.0), (-15.0, 120.0))  # 30 x 90
 OUTLINE = np.array([(-60, 0), (60, 0), (60, 30), (15, 30), (15, 120), (-15, 120), (-15, 30), (-60, 30)], float)
 CENTRE_OF_GRAVITY = (0.0, 45.0)
-KEYPOINTS = np.concatenate([OUTLINE, [CENTRE_OF_GRAVITY]])  # (9, 2) in the block frame
+KEYPOINTS = np.array([  # (9, 2) Diffusion Policy's block keypoints in the block frame, in its order
+    [9.26979, 90.04097], [-60.98347, -1.18673], [60.91276, -1.39336], [-0.27050, 25.54363], [-14.06493, 122.81585],
+    [39.00274, 32.85740], [-39.96641, 32.72966], [-16.82434, 62.86318], [23.54146, -1.70029]])
 EVAL_EPISODES, EVAL_STEPS, EVAL_SEED = 50, 300, 100_000
 DEFAULT_DATA = "data/pusht_expert.npz"
 
@@ -149,18 +162,20 @@ class PushTEnv(gymnasium.Env):
         bar_moment = pymunk.moment_for_poly(1, BAR)
         self.block = pymunk.Body(1, 2 * bar_moment)  # Diffusion Policy adds the bar's moment twice
         tee = [pymunk.Poly(self.block, BAR), pymunk.Poly(self.block, STEM)]
-        self.block.center_of_gravity = CENTRE_OF_GRAVITY
-        for shape in (agent_shape, *tee):
-            shape.friction = 1.0
+        self.block.center_of_gravity = CENTRE_OF_GRAVITY  # shapes keep pymunk's friction 0, as in Diffusion Policy
         self.space.add(self.agent, agent_shape, self.block, *tee)
 
-    def set_state(self, state):
-        """Place the agent and the block at state (5,) = agent x, y, block x, y, angle; one physics step."""
+    def set_state(self, state, legacy=False):
+        """Place the agent and the block at state (5,) = agent x, y, block x, y, angle; one physics step.
+        Setting the angle turns the body about its centre of gravity: angle first puts the block's origin at
+        x, y (a recorded state); legacy (Diffusion Policy's evaluation starts) sets the position first."""
         self._build()
         state = [float(v) for v in state]
         self.agent.position = state[:2]
-        self.block.angle = state[4]  # angle first: setting it turns the body about its centre of gravity
-        self.block.position = state[2:4]
+        if legacy:
+            self.block.position, self.block.angle = state[2:4], state[4]
+        else:
+            self.block.angle, self.block.position = state[4], state[2:4]
         self.space.step(1 / SIM_HZ)
         self.steps = 0
 
@@ -169,9 +184,11 @@ class PushTEnv(gymnasium.Env):
         rs = np.random.RandomState(seed)
         state = (options or {}).get("state")
         if state is None:
-            state = [rs.randint(50, 450), rs.randint(50, 450), rs.randint(100, 400), rs.randint(100, 400),
+            drawn = [rs.randint(50, 450), rs.randint(50, 450), rs.randint(100, 400), rs.randint(100, 400),
                      rs.randn() * 2 * np.pi - np.pi]
-        self.set_state(state)
+            self.set_state(drawn, legacy=True)
+        else:
+            self.set_state(state)
         return self._observation(), self._info()
 
     def step(self, action):
@@ -220,16 +237,21 @@ def render_state(state, size=96):
 
 
 def load_replay(path):
-    """Demonstrations in Diffusion Policy's replay layout, from their .zarr folder or our .npz file:
+    """Demonstrations in Diffusion Policy's replay layout, from their zarr folder or .zarr.zip, or our .npz file:
     {"state" (N, 5), "action" (N, 2), "episode_ends" (E,)}, checked for consistency."""
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no Push-T demonstrations at {path}; generate them with "
                                 f"python -m envs.pusht_expert --out {path}")
-    if path.suffix == ".zarr":
+    if path.is_dir() or path.suffix == ".zip":  # a zarr folder, or a zarr zipped (Diffusion Policy's .zarr.zip)
         import zarr
-        root = zarr.open_group(str(path), mode="r")
-        read = lambda key: np.asarray(root[key][:])  # noqa: E731
+        store = zarr.storage.ZipStore(path, mode="r", read_only=True) if path.suffix == ".zip" else str(path)
+        root = zarr.open_group(store, mode="r")
+
+        def read(key):
+            if key not in root:
+                raise KeyError(key)
+            return np.asarray(root[key][:])
     else:
         with np.load(path) as npz:
             stored = {key: npz[key] for key in npz.files}

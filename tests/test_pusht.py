@@ -8,9 +8,10 @@ import pytest
 import envs
 from envs import pusht
 from envs.pusht_expert import expert_episode, generate
-from conftest import TINY, run
+from conftest import ROOT, TINY, run
 
-
+HUMAN = ROOT.parent / "shared/data/pusht/pusht_cchi_v7_replay.zarr"
+needs_human = pytest.mark.skipif(not HUMAN.exists(), reason=f"Diffusion Policy's human demonstrations not at {HUMAN}")
 
 
 
@@ -69,11 +70,18 @@ def test_env_is_deterministic_for_a_seed_and_resets_as_diffusion_policy():
     np.testing.assert_array_equal(run(7), run(7))
     assert not np.allclose(run(7), run(8))
     rs = np.random.RandomState(7)
-    expected = [rs.randint(50, 450), rs.randint(50, 450), rs.randint(100, 400), rs.randint(100, 400),
-                rs.randn() * 2 * np.pi - np.pi]
+    drawn = [rs.randint(50, 450), rs.randint(50, 450), rs.randint(100, 400), rs.randint(100, 400),
+             rs.randn() * 2 * np.pi - np.pi]
     env = pusht.PushTEnv()
     env.reset(seed=7)
-    np.testing.assert_allclose(env.state[2:], expected[2:], atol=1e-9)  # the agent has moved for 10 ms already
+    # the legacy order: the origin goes to the drawn x, y at angle 0, then the body turns about its centre of
+    # gravity, which stays at x, y + (0, 45); the origin ends at that centre less the turned (0, 45)
+    c, s = np.cos(drawn[4]), np.sin(drawn[4])
+    origin = np.array(drawn[2:4]) + [0.0, 45.0] - np.array([-s * 45.0, c * 45.0])
+    np.testing.assert_allclose(env.state[2:], [*origin, drawn[4]], atol=1e-9)  # the agent has moved for 10 ms already
+    # an explicit state is placed exactly (angle first), as a recorded one must be
+    env.reset(options={"state": drawn})
+    np.testing.assert_allclose(env.state[2:], drawn[2:], atol=1e-9)
 
 
 def test_image_observation_shows_the_goal_and_an_unknown_kind_is_refused_by_name():
@@ -109,6 +117,68 @@ def test_zarr_loader_reads_diffusion_policys_layout(tmp_path):
         pusht.load_replay(tmp_path / "broken.zarr")
     with pytest.raises(FileNotFoundError, match="python -m envs.pusht_expert --out"):
         pusht.load_replay(tmp_path / "missing.npz")
+
+
+@needs_human
+def test_recorded_human_episodes_replay_in_the_simulator():
+    """Diffusion Policy's physics: its first five human episodes (738 steps), rolled from their first recorded
+    state under their recorded targets, give back the recorded block trajectory (measured: 2.5e-4 px, 1e-5 rad,
+    float32 rounding; with friction 1 on the shapes it drifts 45 to 210 px). On the whole file 203 of 206
+    episodes stay within 2e-3 px; 50 and 186 jump 9 to 10 px at their first step and 107 drifts to 0.17 px."""
+    data = pusht.load_replay(HUMAN)
+    ends = data["episode_ends"][:5]
+    starts = np.concatenate([[0], ends[:-1]])
+    env = pusht.PushTEnv()
+    for start, end in zip(starts, ends):
+        env.reset(options={"state": data["state"][start]})
+        for k in range(start, end):
+            recorded = data["state"][k]
+            np.testing.assert_allclose(env.state[:4], recorded[:4], atol=1e-3, err_msg=f"step {k}")
+            assert abs((env.state[4] - recorded[4] + np.pi) % (2 * np.pi) - np.pi) < 1e-4, f"step {k}"
+            env.step(data["action"][k])
+
+
+@needs_human
+def test_state_observation_holds_diffusion_policys_keypoints():
+    zarr = pytest.importorskip("zarr")
+    root = zarr.open_group(str(HUMAN), mode="r")
+    state, recorded = root["data/state"][:].astype(np.float64), root["data/keypoint"][:].astype(np.float64)
+    obs = pusht.state_observation(state)  # (N, 20): the keypoints flattened, then the agent
+    error = np.abs(obs[:, :18].reshape(-1, 9, 2) - recorded).max((1, 2))
+    assert np.median(error) < 1e-4 and np.quantile(error, 0.99) < 0.05  # measured 1.5e-5 and 0.038 px
+    np.testing.assert_array_equal(obs[:, 18:], state[:, :2])
+
+
+def test_evaluation_starts_are_diffusion_policys_legacy_ones():
+    """Position then angle: on the 50 evaluation seeds the block's origin lands a median 61 px from the drawn x, y
+    (where setting the angle first would leave it)."""
+    moved = []
+    for i in range(pusht.EVAL_EPISODES):
+        rs = np.random.RandomState(pusht.EVAL_SEED + i)
+        drawn = [rs.randint(50, 450), rs.randint(50, 450), rs.randint(100, 400), rs.randint(100, 400)]
+        env = pusht.PushTEnv()
+        env.reset(seed=pusht.EVAL_SEED + i)
+        moved.append(np.linalg.norm(env.state[2:4] - drawn[2:4]))
+    assert 55 < np.median(moved) < 65  # 90 |sin(angle / 2)| each, and a few pixels where the agent starts on the block
+
+
+def test_zipped_zarr_reads_as_its_folder(tmp_path):
+    zarr = pytest.importorskip("zarr")
+    rng = np.random.default_rng(1)
+    state, action = rng.uniform(0, 512, (6, 5)), rng.uniform(0, 512, (6, 2))
+    with zarr.storage.ZipStore(tmp_path / "replay.zarr.zip", mode="w") as store:
+        root = zarr.open_group(store, mode="w", zarr_format=2)
+        root.create_array("data/state", data=state)
+        root.create_array("data/action", data=action)
+        root.create_array("meta/episode_ends", data=np.array([2, 6]))
+    data = pusht.load_replay(tmp_path / "replay.zarr.zip")
+    np.testing.assert_array_equal(data["state"], state)
+    np.testing.assert_array_equal(data["action"], action)
+    np.testing.assert_array_equal(data["episode_ends"], [2, 6])
+    with zarr.storage.ZipStore(tmp_path / "broken.zarr.zip", mode="w") as store:
+        zarr.open_group(store, mode="w", zarr_format=2).create_array("data/state", data=state)
+    with pytest.raises(ValueError, match="broken.zarr.zip has no 'data/action'"):
+        pusht.load_replay(tmp_path / "broken.zarr.zip")
 
 
 def test_generator_file_round_trips_and_replays_in_the_simulator(tmp_path, monkeypatch):
