@@ -3,6 +3,7 @@ RealSense D405 (640 x 480 at 30 Hz), each read by its own capture thread that ke
 
     camera = RealSense(serial=None).start()      # or Orbbec(), UVC(index), FakeCamera(render)
     stamp, image = camera.latest(size=(96, 96))   # time.monotonic of capture, (H, W, 3) uint8 RGB, resized
+    camera.latest(after=stamp)                    # waits for a frame captured after that one
     camera.stop()
 
 The SDKs are optional imports: pyrealsense2 (pip install pyrealsense2), pyorbbecsdk (Orbbec's wheel for your
@@ -33,7 +34,7 @@ class Camera:
     name = "camera"
 
     def __init__(self):
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()  # notified on every new frame
         self._stop = threading.Event()
         self._frame = None  # (stamp, image)
         self._thread = None
@@ -58,26 +59,34 @@ class Camera:
     def _run(self):
         try:
             while not self._stop.is_set():
-                image = self.grab()
-                if image is not None:
-                    with self._lock:
-                        self._frame = (time.monotonic(), np.ascontiguousarray(image, dtype=np.uint8))
-                        self.frames += 1
+                self.capture()
         except Exception as error:  # noqa: BLE001 - kept and raised by latest()
-            self.error = error
+            with self._lock:
+                self.error = error
+                self._lock.notify_all()
 
-    def latest(self, size=None, max_age=None, wait=1.0):
-        """(stamp, image) of the newest frame, resized to size (H, W) if given; waits up to `wait` s for the first.
-        Raises RuntimeError if the capture thread died or the newest frame is older than max_age seconds."""
-        deadline = time.monotonic() + wait
-        while self._frame is None and self.error is None and time.monotonic() < deadline:
-            time.sleep(0.005)
-        if self.error is not None:
-            raise RuntimeError(f"camera {self.name} failed: {self.error!r}")
+    def capture(self):
+        """Grab one frame and keep it as the newest, stamped now: what the capture thread does in a loop."""
+        image = self.grab()
+        if image is not None:
+            with self._lock:
+                self._frame = (time.monotonic(), np.ascontiguousarray(image, dtype=np.uint8))
+                self.frames += 1
+                self._lock.notify_all()
+
+    def latest(self, size=None, max_age=None, wait=1.0, after=None):
+        """(stamp, image) of the newest frame, resized to size (H, W) if given; waits up to `wait` s for the first,
+        or for one captured after the stamp `after`, so that two reads never return the same frame. Raises
+        RuntimeError if the capture thread died, no such frame came, or it is older than max_age seconds."""
+        after = -np.inf if after is None else after
         with self._lock:
-            frame = self._frame
-        if frame is None:
-            raise RuntimeError(f"camera {self.name} gave no frame within {wait} s")
+            self._lock.wait_for(lambda: self.error is not None or self._frame is not None and self._frame[0] > after,
+                                timeout=wait)
+            frame, error = self._frame, self.error
+        if error is not None:
+            raise RuntimeError(f"camera {self.name} failed: {error!r}")
+        if frame is None or frame[0] <= after:
+            raise RuntimeError(f"camera {self.name} gave no {'new ' if frame else ''}frame within {wait} s")
         stamp, image = frame
         if max_age is not None and time.monotonic() - stamp > max_age:
             raise RuntimeError(f"camera {self.name}: newest frame is {time.monotonic() - stamp:.3f} s old "

@@ -103,13 +103,15 @@ def next_index(folder):
     return int(found[-1].stem.split("_")[1]) + 1 if found else 0
 
 
-def observe(arm, cameras, size):
-    """One step of observation: proprioception and the newest frame of each camera."""
+def observe(arm, cameras, size, start, previous=None):
+    """One step of observation begun at `start` (time.monotonic): proprioception and, of each camera, the newest
+    frame captured after the one `previous` step recorded (waiting for it), so that no frame is recorded twice."""
     state = arm.state()
     step = {"state": state.proprioception(), "velocity": state.velocities.copy(), "torque": state.torques.copy(),
-            "time": np.float64(time.monotonic())}
+            "time": np.float64(start)}
     for name, camera in cameras.items():
-        stamp, image = camera.latest(size=size, max_age=0.5)
+        after = previous[f"{name}_time"] if previous is not None else None
+        stamp, image = camera.latest(size=size, max_age=0.5, wait=0.5, after=after)
         step[name], step[f"{name}_time"] = image, np.float64(stamp)
     return step
 
@@ -117,9 +119,9 @@ def observe(arm, cameras, size):
 def record_episode(arm, leader, cameras, args, bar=None):
     """One episode of args.seconds at args.hz; returns its steps (dicts of arrays)."""
     size, period, steps = tuple(args.image_size), 1.0 / args.hz, []
-    wake = time.monotonic()
+    start = time.monotonic()
     for _ in range(int(round(args.seconds * args.hz))):
-        step = observe(arm, cameras, size)
+        step = observe(arm, cameras, size, start, steps[-1] if steps else None)
         if leader is not None:
             action = leader.state().proprioception()
             target = arm.check(action[:6], action[6])  # what the follower is sent, clipped onto the limits
@@ -128,8 +130,9 @@ def record_episode(arm, leader, cameras, args, bar=None):
         steps.append(step)
         if bar is not None:
             bar.update()
-        wake += period
-        time.sleep(max(0.0, wake - time.monotonic()))
+        wake = start + period  # a step that ran late delays the next rather than crowding it: steps stay a period apart
+        while (start := time.monotonic()) < wake:
+            time.sleep(wake - start)
     if leader is None:  # hand guiding: the action at a step is where the arm is at the next one
         for now, following in zip(steps, steps[1:] + steps[-1:]):
             now["action"] = following["state"].copy()

@@ -10,19 +10,19 @@ import json
 import re
 import sys
 import time
-import types
 
 import numpy as np
 import pytest
 
 pytest.importorskip("can", reason="robot/ needs python-can: pip install -e '.[robot]'")
 
+import envs  # noqa: E402
 from envs import yam as yam_env  # noqa: E402
 from robot import damiao, record  # noqa: E402
 from robot.cameras import FakeCamera, RealSense, UVC, Orbbec  # noqa: E402
 from robot.sim import SimArm  # noqa: E402
-from robot.yam import JOINT_LIMITS, ArmConfig, ArmHalted, UnsafeCommand, YAM  # noqa: E402
-from scripts import run
+from robot.yam import JOINT_LIMITS, ArmConfig, ArmHalted, ArmState, UnsafeCommand, YAM  # noqa: E402
+from conftest import TINY, run  # noqa: E402
 
 RATE = 250.0
 _names = itertools.count()
@@ -349,23 +349,41 @@ def test_mujoco_gravity_of_a_pendulum(tmp_path):
 # ----- cameras
 def test_fake_camera_keeps_the_newest_timestamped_frame_resized():
     counter = itertools.count()
-    camera = FakeCamera(lambda: np.full((48, 64, 3), next(counter) % 256, np.uint8), fps=200).start()
-    try:
-        stamp, image = camera.latest(size=(24, 32))
-        assert image.shape == (24, 32, 3) and image.dtype == np.uint8 and stamp <= time.monotonic()
-        time.sleep(0.05)
-        later, newer = camera.latest()
-        assert later > stamp and newer.shape == (48, 64, 3) and newer[0, 0, 0] > image[0, 0, 0]
-    finally:
-        camera.stop()
-    assert not camera._thread.is_alive()
+    camera = FakeCamera(lambda: np.full((48, 64, 3), next(counter) % 256, np.uint8), fps=1000)
+    camera.capture()  # what the capture thread does, here in the test's own hands
+    stamp, image = camera.latest(size=(24, 32))
+    assert image.shape == (24, 32, 3) and image.dtype == np.uint8 and stamp <= time.monotonic()
+    camera.capture()
+    later, newer = camera.latest()
+    assert later > stamp and newer.shape == (48, 64, 3) and newer[0, 0, 0] > image[0, 0, 0]
     time.sleep(0.06)
     with pytest.raises(RuntimeError, match="newest frame is .* old"):
         camera.latest(max_age=0.05)
+    camera.start()
+    assert camera.latest(after=later)[0] > later  # the thread's frames
+    camera.stop()
+    assert not camera._thread.is_alive()
+
+
+def test_a_recorded_step_never_repeats_a_camera_frame():
+    """The recorder's race: a capture thread that falls behind gave two steps the same frame (and timestamp);
+    a step now takes the frame after the previous step's, and says so if none comes."""
+    class Arm:
+        def state(self):
+            return ArmState(np.zeros(7), np.zeros(7), np.zeros(7), np.zeros((7, 2)), np.ones(7), np.zeros(7), 0.0)
+    camera = FakeCamera(lambda: np.zeros((8, 8, 3), np.uint8), fps=1000, name="front")
+    camera.capture()
+    first = record.observe(Arm(), {"front": camera}, (8, 8), start=0.0)
+    with pytest.raises(RuntimeError, match="camera front gave no new frame within 0.5 s"):
+        record.observe(Arm(), {"front": camera}, (8, 8), start=0.1, previous=first)  # the thread fell behind
+    camera.capture()
+    second = record.observe(Arm(), {"front": camera}, (8, 8), start=0.1, previous=first)
+    assert second["front_time"] > first["front_time"] and second["time"] == 0.1
 
 
 def test_a_camera_that_fails_says_so_and_missing_sdks_say_what_to_install(monkeypatch):
     broken = FakeCamera(lambda: 1 / 0, name="wrist").start()
+    broken._thread.join()  # the capture thread ends on the error
     with pytest.raises(RuntimeError, match="camera wrist failed: ZeroDivisionError"):
         broken.latest(wait=1.0)
     broken.stop()
@@ -405,7 +423,8 @@ def test_episodes_are_written_atomically_and_read_back_as_training_windows(tmp_p
         record.save_episode(tmp_path, 2, first)
     monkeypatch.undo()
     assert len(list(tmp_path.iterdir())) == 3
-    args = types.SimpleNamespace(yam_data=str(tmp_path), yam_obs="cameras", yam_holdout=0)
+    task = envs.load("yam")
+    args = task.options(data=str(tmp_path))
     obs, chunks = yam_env.training_data(args)
     assert obs["state"].shape == (8, 2, 7) and obs["front"].shape == (8, 2, 8, 8, 3) and chunks.shape == (8, 16, 7)
     # step 1 of episode 0 sees steps 0, 1; its chunk is the actions 1.. clamped to the episode's last
@@ -413,9 +432,9 @@ def test_episodes_are_written_atomically_and_read_back_as_training_windows(tmp_p
     np.testing.assert_array_equal(obs["wrist"][5, :, 0, 0, 0], [100, 100])  # episode 1 starts again
     np.testing.assert_allclose(chunks[1, :4], [s["action"] for s in first[1:5]])
     np.testing.assert_allclose(chunks[1, 4:], np.repeat(first[4]["action"][None], 12, 0))
-    state_obs, _ = yam_env.training_data(types.SimpleNamespace(**{**vars(args), "yam_obs": "state"}))
+    state_obs, _ = yam_env.training_data(task.options(data=str(tmp_path), obs="state"))
     np.testing.assert_allclose(state_obs, obs["state"])
-    held = types.SimpleNamespace(**{**vars(args), "yam_holdout": 1})
+    held = task.options(data=str(tmp_path), holdout=1)
     assert yam_env.training_data(held)[1].shape == (5, 16, 7)
     with pytest.raises(ValueError, match="python -m robot.deploy"):
         yam_env.evaluate(lambda o: None, args)
@@ -442,14 +461,13 @@ def test_the_loader_names_what_is_wrong(tmp_path):
     (tmp_path / "episode_0000.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="episode_0000.npz is not a readable episode"):
         yam_env.load_episodes(tmp_path)
-    with pytest.raises(ValueError, match="yam_obs must be"):
-        yam_env.stack([fake_episode(2)[0]], "pixels")
+    with pytest.raises(ValueError, match="--obs must be one of cameras, state on yam, got 'pixels'"):
+        envs.load("yam").options(obs="pixels")
 
 
 # ----- record -> train -> deploy, as a user types them
 SIM = ["--sim", "--rate-hz", "100", "--reply-timeout", "1.0"]  # deadlines for a shared CI machine, see the top
-TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1",
-        "--batch-size", "8", "--ema-decay", "0.5"]
+TRAIN_YAM = ["--task", "yam", *TINY, "--batch-size", "8", "--ema-decay", "0.5"]
 
 
 
@@ -472,13 +490,15 @@ def test_recording_from_the_simulated_leader(recording):
     # the follower lags its leader by the tracking error only
     assert np.abs(episodes[1]["state"][5:] - episodes[1]["action"][4:-1]).max() < 0.3
     assert np.ptp(episodes[0]["wrist"].reshape(25, -1).mean(1)) > 1  # the wrist camera saw the gripper move
-    assert (np.diff(episodes[0]["front_time"]) > 0).all() and (np.diff(episodes[0]["time"]) > 0.05).all()
+    for episode in episodes:  # every step a new frame of each camera, the steps a full period apart
+        assert (np.diff(episode["front_time"]) > 0).all() and (np.diff(episode["wrist_time"]) > 0).all()
+        assert (np.diff(episode["time"]) >= 1 / meta["hz"]).all()
 
 
 def test_record_train_deploy_with_the_proprioception(recording, tmp_path):
     import train  # in this process: train.py's own tests run it as a subprocess already
-    ckpt = str(train.main(["--task", "yam", "--yam-data", str(recording), "--yam-obs", "state", "--max-steps", "40",
-                           *TINY, "--out", str(tmp_path / "run")]))
+    ckpt = str(train.main([*TRAIN_YAM, "--data", str(recording), "--obs", "state", "--max-steps", "40",
+                           "--out", str(tmp_path / "run")]))
     out = run("-m", "robot.deploy", "--ckpt", ckpt, "--steps", "12", "--threads", "1", "--sim-log",
               str(tmp_path / "frames.json"), *SIM).stdout
     assert "12 steps in" in out and "12 targets sent" in out
@@ -491,8 +511,8 @@ def test_record_train_evaluate_deploy_with_both_cameras(recording, tmp_path, mon
     import eval as evaluate_script
     import train
     from robot import deploy
-    ckpt = str(train.main(["--task", "yam", "--yam-data", str(recording), "--yam-holdout", "1", "--max-steps", "2",
-                           *TINY, "--out", str(tmp_path / "run")]))
+    ckpt = str(train.main([*TRAIN_YAM, "--data", str(recording), "--holdout", "1", "--max-steps", "2",
+                           "--out", str(tmp_path / "run")]))
     scores = evaluate_script.main(["--ckpt", ckpt, "--nfe", "1", "--threads", "1"])
     assert scores[0]["chunks"] == 4 and np.isfinite(scores[0]["joint_error"])  # 25 held-out steps: 0, 8, 16, 24
     seen, real = [], deploy.policy_from_checkpoint
@@ -525,8 +545,8 @@ def checkpoint(tmp_path_factory):
                                         "action": list(record.NAMES), "source": "hand"})
     record.save_episode(folder / "data", 0, fake_episode(12))
     import train
-    return str(train.main(["--task", "yam", "--yam-data", str(folder / "data"), "--yam-obs", "state", "--max-steps",
-                           "3", *TINY, "--out", str(folder / "run")]))
+    return str(train.main([*TRAIN_YAM, "--data", str(folder / "data"), "--obs", "state", "--max-steps",
+                           "3", "--out", str(folder / "run")]))
 
 
 def reaching(state):
