@@ -42,9 +42,11 @@ class Args:
     max_velocity: float = 0.5
     """fastest the commanded joint positions move (rad/s)"""
     reply_timeout: float = 0.025
-    """the driver's deadline for motor replies (s)"""
+    """the driver's deadline for motor replies (s); the motors' own timeout may be up to max(0.4 s, this)"""
     rate_hz: float = 250.0
     """rate of the driver's command loop"""
+    supply_voltage: int = 24
+    """the motors' supply voltage (V): 24 or 48, as the arm is wired; enable() checks the motors agree"""
     gravity_model: str = ""
     """MuJoCo XML of the arm for the gravity feed-forward (needs mujoco); empty: none"""
     front: str = "orbbec"
@@ -80,11 +82,13 @@ def image_sizes(args, checkpoint):
 
 def open_setup(args, cameras_needed):
     """(arm, cameras, simulator or None); the arm not yet enabled."""
-    config = ArmConfig(max_velocity=args.max_velocity, reply_timeout=args.reply_timeout, rate_hz=args.rate_hz)
+    config = ArmConfig(max_velocity=args.max_velocity, reply_timeout=args.reply_timeout, rate_hz=args.rate_hz,
+                       supply_voltage=args.supply_voltage, motor_timeout=max(0.4, args.reply_timeout))
     gravity = MujocoGravity(args.gravity_model) if args.gravity_model else None
     if args.sim:
         from robot.sim import SimArm, sim_cameras
-        sim = SimArm("yam-deploy", command_timeout=max(0.4, args.reply_timeout)).start()
+        sim = SimArm("yam-deploy", command_timeout=config.motor_timeout,
+                     supply_voltage=args.supply_voltage).start()
         return YAM(bus=sim.host_bus(), config=config, gravity=gravity, close_bus=True), \
             (sim_cameras(sim) if cameras_needed else {}), sim
     from robot.cameras import open_camera

@@ -65,9 +65,11 @@ class Args:
     image_size: tuple[int, ...] = (96, 96)
     """height and width the frames are stored at (the policy's input)"""
     reply_timeout: float = 0.025
-    """the driver's deadline for motor replies (s)"""
+    """the driver's deadline for motor replies (s); the motors' own timeout may be up to max(0.4 s, this)"""
     rate_hz: float = 250.0
     """rate of the driver's command loop"""
+    supply_voltage: int = 24
+    """the motors' supply voltage (V): 24 or 48, as the arm is wired; enable() checks the motors agree"""
     sim: bool = False
     """use simulated motors on python-can's virtual bus, a scripted hand and fake cameras (their command timeout
     is 0.4 s, or --reply-timeout if longer)"""
@@ -141,18 +143,21 @@ def record_episode(arm, leader, cameras, args, bar=None):
 
 def open_setup(args):
     """(follower, leader or None, cameras, simulators) for the arguments, the arms enabled."""
-    config = ArmConfig(reply_timeout=args.reply_timeout, rate_hz=args.rate_hz)
+    config = ArmConfig(reply_timeout=args.reply_timeout, rate_hz=args.rate_hz, supply_voltage=args.supply_voltage,
+                       motor_timeout=max(0.4, args.reply_timeout))
     gravity = MujocoGravity(args.gravity_model) if args.gravity_model else None
     sims = []
     if args.sim:
         from robot.sim import SimArm, sim_cameras
-        follower_sim = SimArm("yam-record-follower", command_timeout=max(0.4, args.reply_timeout)).start()
+        follower_sim = SimArm("yam-record-follower", command_timeout=config.motor_timeout,
+                              supply_voltage=args.supply_voltage).start()
         sims.append(follower_sim)
         arm = YAM(bus=follower_sim.host_bus(), config=config, gravity=gravity, close_bus=True)
         cameras = sim_cameras(follower_sim)
         leader = None
         if args.source == "leader":
-            leader_sim = SimArm("yam-record-leader", command_timeout=max(0.4, args.reply_timeout)).start()
+            leader_sim = SimArm("yam-record-leader", command_timeout=config.motor_timeout,
+                                supply_voltage=args.supply_voltage).start()
             sims.append(leader_sim)
             leader = YAM(bus=leader_sim.host_bus(), config=config, gravity=gravity, close_bus=True)
     else:

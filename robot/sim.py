@@ -7,14 +7,18 @@ so that the driver, the recorder and the deployment run end to end without hardw
     sim.frames(after=t)                      # every frame the motors received after t, decoded
 
 Each motor answers every frame it receives on motor ID + 0x10 and applies, while enabled, the MIT law
-tau = kp (p_des - p) + kd (v_des - v) + tau_ff, clamped to its T_MAX. Joint dynamics, per motor and independent:
-J dv/dt = tau + tau_hand - g(q) - b v, integrated by semi-implicit Euler in steps of at most 0.5 ms up to the
-time of each event, with hard stops 0.1 rad past the joint limits; g is an optional gravity function (the
-torque that holds the arm, as MuJoCo's qfrc_bias), tau_hand = K (q_hand(t) - q) - D v an optional scripted
-hand (`guide`; K = 5 Nm/rad, D = 0.5 Nm s/rad) that moves the arm as a person would. A motor that receives
-no command for `command_timeout` (0.4 s, as the real motors' default) reports lost communication (0xD) and
-only damps. The clock is time.monotonic, or any function given as `clock` (the tests' lock-step clock), and
-the replies carry its time as their timestamps.
+tau = kp (p_des - p) + kd (v_des - v) + tau_ff, clamped to its T_MAX, reading the frames over the ranges in its
+registers PMAX, VMAX, TMAX (Damiao's defaults at `supply_voltage` unless a test writes others with
+`registers`). Register reads and writes on 0x7FF are answered as robot/damiao.py describes.
+
+Joint dynamics, per motor and independent: J dv/dt = tau + tau_hand - g(q) - b v, integrated by semi-implicit
+Euler in steps of at most 0.5 ms up to the time of each event, with hard stops 0.1 rad past the joint limits; g
+is an optional gravity function (the torque that holds the arm, as MuJoCo's qfrc_bias), tau_hand =
+K (q_hand(t) - q) - D v an optional scripted hand (`guide`; K = 5 Nm/rad, D = 0.5 Nm s/rad) that moves the arm as
+a person would. A motor that receives no command for its TIMEOUT register (`command_timeout`, 0.4 s, as the real
+motors' default; 0 = never) reports lost communication (0xD) and only damps, until a clear-error frame. The
+clock is time.monotonic, or any function given as `clock` (the lock-step clock of robot/lockstep.py), and the
+replies carry its time as their timestamps.
 
 Faults (`inject(kind, motor, ...)`), each from its onset until `clear()`:
     drop       the motor's replies are lost (it still obeys commands)
@@ -24,9 +28,14 @@ Faults (`inject(kind, motor, ...)`), each from its onset until `clear()`:
     jump       its replies report the position `offset` rad away from the true one
     error      it latches error `code` (e.g. 0xC rotor over-temperature), stops driving and reports the code
     silent     it stops answering and obeying altogether (a dead motor)
+    extended   its replies go out with 29-bit (extended) IDs, as from another device on the bus
+    blocked    its joint meets an obstacle at `at` rad on the side it is on (an object in the gripper, a clog)
     bus_cut    no frame reaches any motor and none answers (a cable pulled; motor ignored)
 
-Exports: SimArm, FAULTS.
+Each frame a motor receives is kept with the position its last reply reported (`measured`, what a driver
+could know then), for the frame checker of robot/lockstep.py.
+
+Exports: SimArm, FAULTS, scripted_hand, sim_cameras.
 """
 import threading
 import time
@@ -34,23 +43,32 @@ import time
 import numpy as np
 
 from robot import damiao
+from robot.startup import TIMEOUT_UNIT
 from robot.yam import JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES
 
-FAULTS = ("drop", "late", "truncate", "corrupt", "jump", "error", "silent", "bus_cut")
+FAULTS = ("drop", "late", "truncate", "corrupt", "jump", "error", "silent", "extended", "blocked", "bus_cut")
 INERTIA = np.array([0.05, 0.05, 0.03, 0.01, 0.005, 0.005, 0.005])  # kg m^2 seen by each motor
 FRICTION = np.array([0.2, 0.2, 0.2, 0.05, 0.02, 0.02, 0.02])  # Nm s/rad
 HAND_STIFFNESS, HAND_DAMPING, TIMEOUT_KD = 5.0, 0.5, 1.0
+KINDS = {damiao.ENABLE: "enable", damiao.DISABLE: "disable", damiao.SET_ZERO: "zero", damiao.CLEAR_ERROR: "clear"}
 
 
 class SimArm:
     """Seven simulated motors (j1..j6 and the gripper) on a virtual CAN channel, run by a daemon thread."""
 
     def __init__(self, channel="yam-sim", start_positions=None, gravity=None, gripper_motor="DM4310",
-                 gripper_range=(0.0, 2.0), command_timeout=0.4, clock=time.monotonic):
+                 gripper_range=(0.0, 2.0), command_timeout=0.4, clock=time.monotonic, supply_voltage=24,
+                 registers=None):
         import can
-        self.channel, self.gravity, self.command_timeout, self.clock = channel, gravity, command_timeout, clock
-        self.motor_types = MOTOR_TYPES + (gripper_motor,)
-        self.t_max = np.array([damiao.MOTORS[k][2] for k in self.motor_types])
+        self.channel, self.gravity, self.clock = channel, gravity, clock
+        self.motors = [damiao.motor(kind, supply_voltage) for kind in MOTOR_TYPES + (gripper_motor,)]
+        self.registers = [{damiao.REGISTERS["MST_ID"]: MOTOR_IDS[i] + damiao.REPLY_OFFSET,
+                           damiao.REGISTERS["ESC_ID"]: MOTOR_IDS[i], damiao.REGISTERS["CTRL_MODE"]: 1,
+                           damiao.REGISTERS["TIMEOUT"]: int(round(command_timeout / TIMEOUT_UNIT)),
+                           damiao.REGISTERS["PMAX"]: m.p_max, damiao.REGISTERS["VMAX"]: m.v_max,
+                           damiao.REGISTERS["TMAX"]: m.t_max} for i, m in enumerate(self.motors)]
+        for i, values in (registers or {}).items():  # {motor index: {register name: value}}
+            self.registers[i].update({damiao.REGISTERS[name]: value for name, value in values.items()})
         stops = np.concatenate([JOINT_LIMITS, [sorted(gripper_range)]])
         self.stops = stops + np.array([-0.1, 0.1])
         default = np.array([0.0, 0.3, 0.3, 0.0, 0.0, 0.0, gripper_range[0]])
@@ -59,9 +77,10 @@ class SimArm:
         self.command = np.zeros((7, 5))  # p, v, kp, kd, tau of the last MIT frame
         self.enabled, self.error = np.zeros(7, bool), np.zeros(7, int)
         self.last_command = np.full(7, np.inf)
+        self.reported = np.full(7, np.nan)  # the position each motor's last reply reported
         self.hand = None  # q_hand(t) -> (7,), or None
         self.faults = {}  # motor index (or "bus") -> (kind, params)
-        self.received = []  # (time, arbitration ID, data bytes) of every frame a motor got
+        self.received = []  # (time, arbitration ID, data bytes, reported position) of every frame a motor got
         self._late = []  # (due time, message)
         # the replies keep the timestamps the motors give them, in the simulator's clock
         self._bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False, preserve_timestamps=True)
@@ -112,6 +131,8 @@ class SimArm:
             raise ValueError(f"unknown fault {kind!r}; choose one of {', '.join(FAULTS)}")
         with self._lock:
             onset = self.clock()
+            if kind == "blocked":
+                params = {**params, "side": np.sign(self.position[motor] - params["at"])}
             self.faults["bus" if kind == "bus_cut" else motor] = (kind, params)
             if kind == "error":
                 self.error[motor] = params.get("code", 0xC)
@@ -123,24 +144,28 @@ class SimArm:
 
     def frames(self, after=-np.inf):
         """The frames the motors received after time `after`, decoded: dicts with t, motor (index), kind
-        ('mit', 'enable', 'disable', 'zero', 'clear', 'bad') and for 'mit' p, v, kp, kd, tau."""
+        ('mit', 'enable', 'disable', 'zero', 'clear', 'register', 'bad'), measured (the position the motor's last
+        reply reported, None before any) and for 'mit' p, v, kp, kd, tau."""
         out = []
         with self._lock:
             received = list(self.received)
-        for t, arbitration_id, data in received:
+        for t, arbitration_id, data, reported in received:
             if t <= after:
                 continue
-            i = arbitration_id - MOTOR_IDS[0]
+            register = damiao.decode_register(data) if arbitration_id == damiao.REGISTER_ID else None
+            i = MOTOR_IDS.index(register[0]) if register else arbitration_id - MOTOR_IDS[0]
+            frame = {"t": t, "motor": i, "measured": None if np.isnan(reported) else float(reported)}
             code = damiao.decode_special(data)
-            names = {damiao.ENABLE: "enable", damiao.DISABLE: "disable", damiao.SET_ZERO: "zero",
-                     damiao.CLEAR_ERROR: "clear"}
-            if code is not None:
-                out.append({"t": t, "motor": i, "kind": names[code]})
+            if register:
+                frame["kind"] = "register"
+            elif code is not None:
+                frame["kind"] = KINDS[code]
             elif len(data) == 8:
-                p, v, kp, kd, tau = damiao.decode_mit(self.motor_types[i], data)
-                out.append({"t": t, "motor": i, "kind": "mit", "p": p, "v": v, "kp": kp, "kd": kd, "tau": tau})
+                p, v, kp, kd, tau = damiao.decode_mit(self._mapping(i), data)
+                frame.update(kind="mit", p=p, v=v, kp=kp, kd=kd, tau=tau)
             else:
-                out.append({"t": t, "motor": i, "kind": "bad"})
+                frame["kind"] = "bad"
+            out.append(frame)
         return out
 
     # ----- the motors
@@ -150,7 +175,7 @@ class SimArm:
 
     def poll(self, timeout=0.0):
         """Answer every frame waiting on the bus (waiting up to `timeout` for the first), moving the joints up
-        to now; the daemon thread calls it in a loop, a lock-step test calls it between the driver's ticks."""
+        to now; the daemon thread calls it in a loop, a lock-step rig calls it between the driver's ticks."""
         message = self._bus.recv(timeout=timeout)
         while True:
             with self._lock:
@@ -164,17 +189,25 @@ class SimArm:
                 break
             message = self._bus.recv(timeout=0)
         with self._lock:  # after the frames that waited: a simulator starved of CPU does not time out by itself
-            timed_out = self.enabled & (self.error == 1) & (self.clock() - self.last_command > self.command_timeout)
-            self.error[timed_out] = 0xD
+            timeout = np.array([r[damiao.REGISTERS["TIMEOUT"]] * TIMEOUT_UNIT for r in self.registers])
+            timed_out = self.enabled & (self.error == 1) & (timeout > 0) & (self.clock() - self.last_command > timeout)
+            self.error[timed_out] = damiao.LOST_COMMUNICATION
+
+    def _mapping(self, i):
+        """Motor i as its registers map the frames."""
+        r, m = self.registers[i], self.motors[i]
+        return damiao.Motor(m.name, m.volts, *(float(r[damiao.REGISTERS[k]]) for k in ("PMAX", "VMAX", "TMAX")))
 
     def _integrate(self, now):
         driving = self.enabled & (self.error == 1)
-        damping = self.enabled & (self.error == 0xD)
+        damping = self.enabled & (self.error == damiao.LOST_COMMUNICATION)
         pd, vd, kp, kd, tau_ff = self.command.T
         p, v = self.position, self.velocity
+        t_max = np.array([self._mapping(i).t_max for i in range(7)])
+        blocked = [(i, params) for i, (kind, params) in self.faults.items() if kind == "blocked"]
         while now - self._t > 1e-4:
             dt = min(5e-4, now - self._t)
-            tau = np.minimum(np.maximum(kp * (pd - p) + kd * (vd - v) + tau_ff, -self.t_max), self.t_max)
+            tau = np.minimum(np.maximum(kp * (pd - p) + kd * (vd - v) + tau_ff, -t_max), t_max)
             tau = np.where(driving, tau, np.where(damping, -TIMEOUT_KD * v, 0.0))
             total = tau - FRICTION * v
             if self.hand is not None:
@@ -185,17 +218,25 @@ class SimArm:
             p = p + dt * v
             low, high = p < self.stops[:, 0], p > self.stops[:, 1]
             if low.any() or high.any():
-                p, v = np.where(low, self.stops[:, 0], np.where(high, self.stops[:, 1], p)), np.where(low | high, 0.0, v)
+                p = np.where(low, self.stops[:, 0], np.where(high, self.stops[:, 1], p))
+                v = np.where(low | high, 0.0, v)
+            for i, params in blocked:  # the obstacle stops the joint where it meets it
+                if (p[i] - params["at"]) * params["side"] < 0:
+                    p[i], v[i] = params["at"], 0.0
             self.torque = tau
             self._t += dt
         self.position, self.velocity = p, v
 
     def _handle(self, message, now):
-        i = message.arbitration_id - MOTOR_IDS[0]
-        if not 0 <= i < 7 or "bus" in self.faults:
+        if "bus" in self.faults or message.is_extended_id:
             return
         data = bytes(message.data)
-        self.received.append((now, message.arbitration_id, data))
+        if message.arbitration_id == damiao.REGISTER_ID:
+            return self._register(data, now)
+        i = message.arbitration_id - MOTOR_IDS[0]
+        if not 0 <= i < 7:
+            return
+        self.received.append((now, message.arbitration_id, data, self.reported[i]))
         kind, params = self.faults.get(i, (None, {}))
         if kind == "silent":
             return
@@ -215,8 +256,24 @@ class SimArm:
         elif code is None and len(data) == 8:
             self.last_command[i] = now
             if self.enabled[i] and self.error[i] == 1:
-                self.command[i] = damiao.decode_mit(self.motor_types[i], data)
+                self.command[i] = damiao.decode_mit(self._mapping(i), data)
         self._reply(i, kind, params, now)
+
+    def _register(self, data, now):
+        import can
+        request = damiao.decode_register(data)
+        if request is None or request[0] not in MOTOR_IDS:
+            return
+        motor_id, command, register, value = request
+        i = MOTOR_IDS.index(motor_id)
+        self.received.append((now, damiao.REGISTER_ID, data, self.reported[i]))
+        if self.faults.get(i, (None,))[0] == "silent" or register not in self.registers[i]:
+            return
+        if command == damiao.WRITE:
+            self.registers[i][register] = value
+        answer = damiao.register_request(motor_id, command, register, self.registers[i][register])
+        self._bus.send(can.Message(timestamp=now, arbitration_id=self.registers[i][damiao.REGISTERS["MST_ID"]],
+                                   data=answer, is_extended_id=False))
 
     def _reply(self, i, kind, params, now):
         import can
@@ -225,13 +282,15 @@ class SimArm:
         position = self.position[i] + (params.get("offset", 0.5) if kind == "jump" else 0.0)
         reply = damiao.Reply(MOTOR_IDS[i], int(self.error[i]), float(np.clip(position, -12.5, 12.5)),
                              float(self.velocity[i]), float(self.torque[i]), 30, 32)
-        data = damiao.encode_reply(self.motor_types[i], reply)
+        data = damiao.encode_reply(self._mapping(i), reply)
         if kind == "truncate":
             data = data[:params.get("length", 4)]
         elif kind == "corrupt":
             data = bytes([data[0] ^ 0x08]) + data[1:]
+        if kind in (None, "error", "blocked"):  # a reply the driver takes as it is
+            self.reported[i] = damiao.decode_reply(self._mapping(i), data).position
         message = can.Message(timestamp=now, arbitration_id=MOTOR_IDS[i] + damiao.REPLY_OFFSET, data=data,
-                              is_extended_id=False)
+                              is_extended_id=kind == "extended")
         if kind == "late":
             message.timestamp = now + params.get("delay", 0.1)
             self._late.append((message.timestamp, message))
@@ -241,7 +300,7 @@ class SimArm:
 
 def scripted_hand(seed, limits=JOINT_LIMITS):
     """A smooth demonstration for the scripted hand: hand(t) -> (7,), each joint a slow sum of two sines inside
-    the middle half of its range, the gripper closing and opening; different for every seed."""
+    the middle half of its range, the gripper closing and opening (0.2 to 1.0 rad); different for every seed."""
     rng = np.random.default_rng(seed)
     centre, half = limits.mean(1), (limits[:, 1] - limits[:, 0]) / 4
     amplitude, frequency, phase = rng.uniform(0.3, 1.0, (2, 6)) * half / 2, rng.uniform(0.1, 0.4, (2, 6)), \
@@ -250,7 +309,7 @@ def scripted_hand(seed, limits=JOINT_LIMITS):
 
     def hand(t):
         q = centre + (amplitude * np.sin(2 * np.pi * frequency * t + phase)).sum(0)
-        return np.concatenate([q, [1.0 if (t / grip_period) % 1 < 0.5 else 0.2]])
+        return np.concatenate([q, [0.6 + 0.4 * np.cos(2 * np.pi * t / grip_period)]])  # as a hand squeezes
     return hand
 
 

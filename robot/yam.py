@@ -1,116 +1,79 @@
 """The I2RT YAM arm (paper Sec. IV-C) over CAN with python-can: six Damiao joints and a linear gripper.
 
     arm = YAM("can0")              # or YAM(bus=...) on any python-can bus, e.g. robot.sim's virtual one
-    arm.enable()                   # every motor answers, the target is where the arm is, the loop starts
+    arm.enable()                   # registers checked, every motor answers, the loop starts where the arm is
     arm.command(q, gripper)        # q (6,) joint positions (rad), gripper opening in [0, 1]: 0 closed, 1 open
     arm.state()                    # ArmState: positions, velocities, torques, temperatures, error codes
     arm.passive()                  # hand guiding: no stiffness, gravity feed-forward when a model is given
+    arm.hold()                     # back to position control where the arm is
     arm.close()                    # damping, then disable
 
 Action space: a target in R^6 x [0, 1], the six joint positions and the gripper opening, as one Euclidean
-point of R^7 (manifolds.Euclidean(7)). A control thread sends MIT-mode commands to the seven motors at
-`rate_hz` (250 by default): the commanded position walks toward the target by at most max_velocity / rate_hz
-a tick, v_des is that walk's velocity, tau_ff the gravity torque of the model if one is given.
+point of R^7 (manifolds.Euclidean(7)). A control thread sends MIT-mode frames to the seven motors at `rate_hz`
+(250): the commanded position walks from where the arm is toward the target by at most one step, max_velocity /
+rate_hz, a tick; v_des is that walk's velocity, cut so that the frame's equilibrium p_des + kd v_des / kp (where
+the motor settles if no further frame comes) never passes the target; tau_ff is the gravity torque of the
+model, if one is given. The gripper's command leads its measured position by at most gripper_torque_limit / kp.
 
-Safety, inside the driver where no caller can step around it:
-- a target that is not finite, or beyond a joint limit (or the gripper's [0, 1]) by more than `limit_margin`,
-  is refused with UnsafeCommand and nothing changes; one within the margin is clipped onto the limit;
-- every position frame is checked once more just before it is sent: finite, inside the limits, within one
-  step of the last, |v_des| <= max_velocity, |tau_ff| <= gravity_torque_limit; otherwise nothing is sent;
-- the loop halts on a reply missing or stale past `reply_timeout` (25 ms), any error code, a reply that is
-  malformed (length, motor ID) or implausible (a position jump no motor can make in one tick), a motor that
-  reports itself disabled, or a crash of the loop: it sends damping frames (kp = 0, kd = damping_kd) for
-  `damping_seconds`, then disable frames, and every later call raises ArmHalted with the reason.
-The motors themselves fall into damping when no command arrives for their timeout (commonly 400 ms),
-which covers a host that stops altogether.
+Safety, inside the driver where no caller can step around it: every frame is checked just before it is sent
+(robot/safety.py: finite, inside the limits, one step from the last position frame or the measured position, its
+equilibrium inside the limits, speed, gains, torque); one that fails is not sent and the arm halts: damping
+frames (kp = 0, kd = damping_kd, the gravity feed-forward) for damping_seconds, then disable frames, and every
+later call raises ArmHalted. Reply ages come from the bus's timestamps (`bus_clock`).
 
-Exports: JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES, NAMES, ArmConfig, ArmState, UnsafeCommand, ArmHalted, YAM.
-The gravity feed-forward from a MuJoCo model is robot/gravity.py's MujocoGravity.
+The promises, each with its test in tests/test_robot.py; the bounds as `python -m benchmarks.yam_faults` measures
+them (lock-step, 250 Hz, 25 ms deadline): first damping frame after the fault starts, largest step of any position
+frame (in steps of max_velocity / rate_hz, 6 mrad, plus a quantisation level), joint excursion past its target.
+"damping" is a damping frame to every motor in every tick for damping_seconds, then the disable frames.
+
+| fault | detected by | what is sent | 1st damping | step | past target |
+|---|---|---|---|---|---|
+| reply missing or late, motor silent, extended ID | newest reply > reply_timeout old | damping | 28 ms | 1 | 0 |
+| bus cut | the same | damping (none arrives) | motors: 400 ms | 1 | 0 |
+| reply cut short or naming another motor | length, motor ID | damping | 8 ms | 1 | 0 |
+| position jump > max_velocity dt + 0.05 rad | plausibility of the reply | damping | 8 ms | 1 | 0 |
+| error code, motor disabled | the reply's code | damping | 8 ms | 1 | 0 (*) |
+| send error (ENOBUFS), model raises, frame refused | an exception in the tick | damping, same tick | 0 ms | 1 | 0 |
+| the loop stalls (100-350 ms) | replies stamped before the stall | damping, first tick after | stall + 4 ms | 1 | 0 |
+| host dies mid-walk | the motors' TIMEOUT (checked) | nothing: the motors damp | motors: 400 ms | 1 | 0 |
+| joint beyond limit + margin at enable, hold | the measured position | nothing: refused | - | - | - |
+| joint beyond a limit within the margin | - | a walk in from where it is | - | 1 | 0 |
+| TIMEOUT 0 or long, CTRL_MODE, PMAX/VMAX/TMAX | register reads in enable() | nothing: EnableRefused | - | - | - |
+| motors latched 0xD (a bus cut) | enable()'s status query | clear-error, then enable | - | 1 | 0 |
+| gripper blocked or clogged | its lead over the measured position | a command that waits | - | 1 | squeeze 1 Nm |
+
+(*) a motor that faults stops driving and coasts; the simulator's j6, walking at 1.5 rad/s, coasts 0.1 rad past
+its limit onto the hard stop. No frame reaches its output.
+
+Exports: JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES, NAMES, ArmConfig, ArmState, UnsafeCommand, ArmHalted,
+EnableRefused, YAM. The gravity feed-forward from a MuJoCo model is robot/gravity.py's MujocoGravity.
 """
-import dataclasses
 import math
 import threading
 import time
 
 import numpy as np
 
-from robot import damiao
+from robot import damiao, safety, startup
+from robot.config import (JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES, NAMES, ArmConfig, ArmHalted, ArmState,  # noqa: F401
+                          EnableRefused, UnsafeCommand)
 
-NAMES = ("j1", "j2", "j3", "j4", "j5", "j6", "gripper")
-MOTOR_IDS = (0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x07)
-MOTOR_TYPES = ("DM4340",) * 3 + ("DM4310",) * 3
-JOINT_LIMITS = np.array([[-2.618, 3.142], [0.0, 3.665], [0.0, 3.142], [-1.693, 1.571], [-1.571, 1.571],
-                         [-2.094, 2.094]])  # (6, 2) rad
-
-
-@dataclasses.dataclass
-class ArmConfig:
-    rate_hz: float = 250.0
-    """rate of the MIT-mode command loop"""
-    kp: tuple[float, ...] = (80.0, 80.0, 80.0, 40.0, 10.0, 10.0, 20.0)
-    """position gains of j1..j6 and the gripper (Nm/rad)"""
-    kd: tuple[float, ...] = (5.0, 5.0, 5.0, 1.5, 1.0, 1.0, 0.5)
-    """velocity gains of j1..j6 and the gripper (Nm s/rad)"""
-    max_velocity: float = 1.5
-    """fastest the commanded position moves (rad/s); bounds the per-tick step and v_des"""
-    limit_margin: float = 0.05
-    """targets up to this far beyond a limit (rad; gripper: opening) are clipped onto it, further ones refused"""
-    reply_timeout: float = 0.025
-    """a motor silent for longer than this (s) halts the arm"""
-    damping_kd: tuple[float, ...] = (3.0, 3.0, 3.0, 1.0, 0.5, 0.5, 0.3)
-    """kd of the damping frames of a halt"""
-    damping_seconds: float = 0.5
-    """how long a halt damps before it disables the motors"""
-    passive_kd: tuple[float, ...] = (0.3, 0.3, 0.3, 0.1, 0.1, 0.1, 0.1)
-    """kd while hand guiding (passive mode)"""
-    gravity_torque_limit: tuple[float, ...] = (14.0, 14.0, 14.0, 5.0, 5.0, 5.0)
-    """largest gravity feed-forward per joint (Nm), half the motors' T_MAX"""
-    gripper_motor: str = "DM4310"
-    """the gripper's motor: DM4310 or DM3507"""
-    gripper_closed: float = 0.0
-    """motor position of the closed gripper (rad); calibrate on your arm"""
-    gripper_open: float = 2.0
-    """motor position of the open gripper (rad); calibrate on your arm"""
-    enable_timeout: float = 0.5
-    """how long enable() waits for every motor's answer (s)"""
-
-
-@dataclasses.dataclass
-class ArmState:
-    """One read of the arm: per motor (j1..j6, gripper) the last reply and when it came (time.monotonic)."""
-    positions: np.ndarray  # (7,) rad, the gripper's as its motor position
-    velocities: np.ndarray  # (7,) rad/s
-    torques: np.ndarray  # (7,) Nm
-    temperatures: np.ndarray  # (7, 2) MOSFET, rotor (deg C)
-    errors: np.ndarray  # (7,) error codes, 1 = normal
-    stamps: np.ndarray  # (7,) arrival times
-    gripper: float  # opening in [0, 1]
-
-    def proprioception(self):
-        """(7,) the six joint positions then the gripper opening: the observation's "state"."""
-        return np.concatenate([self.positions[:6], [self.gripper]])
-
-
-class UnsafeCommand(ValueError):
-    """A target that the safety layer refused; nothing was sent."""
-
-
-class ArmHalted(RuntimeError):
-    """The arm has halted (damping, then disabled); the message says why."""
+JUMP_TOLERANCE = 0.05  # rad a reply may move beyond the fastest motion * dt (encoder noise, overshoot)
+LABELS = [f"{name} ({motor_id:#04x})" for name, motor_id in zip(NAMES, MOTOR_IDS)]
 
 
 class YAM:
     """The arm on a python-can bus: SocketCAN `channel` (can0), or an existing `bus` (shut down by close() only
-    if close_bus); `gravity` q (6,) -> tau (6,), e.g. a MujocoGravity; see the module docstring."""
+    if close_bus); `gravity` q (6,) -> tau (6,), e.g. a MujocoGravity; `bus_clock` the clock of the bus's
+    timestamps (default: time.time for the SocketCAN bus opened here, else `clock`); see the module docstring."""
 
-    def __init__(self, channel="can0", bus=None, config=None, gravity=None, clock=time.monotonic, close_bus=False):
+    def __init__(self, channel="can0", bus=None, config=None, gravity=None, clock=time.monotonic, close_bus=False,
+                 bus_clock=None):
         self.config = config or ArmConfig()
         c = self.config
         if len(c.kp) != 7 or len(c.kd) != 7 or len(c.damping_kd) != 7 or len(c.passive_kd) != 7:
             raise ValueError("ArmConfig kp, kd, damping_kd and passive_kd need 7 values (j1..j6, gripper)")
-        self.motor_types = MOTOR_TYPES + (c.gripper_motor,)
-        for kind in self.motor_types:
-            damiao._ranges(kind)
+        self.motors = [damiao.motor(kind, c.supply_voltage) for kind in MOTOR_TYPES + (c.gripper_motor,)]
         if bus is None:
             import can
             try:
@@ -119,51 +82,61 @@ class YAM:
                 raise ValueError(f"cannot open the CAN interface {channel!r} ({error}); bring it up with "
                                  f"sudo ip link set {channel} type can bitrate 1000000 && "
                                  f"sudo ip link set {channel} up") from None
-            self._owns_bus = True
+            self._owns_bus, bus_clock = True, bus_clock or time.time  # SocketCAN stamps with the kernel's wall clock
         else:
             self._owns_bus = close_bus
-        self._bus, self.gravity, self.clock = bus, gravity, clock
+        self._bus, self.gravity, self.clock, self.bus_clock = bus, gravity, clock, bus_clock or clock
         lo, hi = sorted((c.gripper_closed, c.gripper_open))
         self.limits = np.concatenate([JOINT_LIMITS, [[lo, hi]]])  # (7, 2) motor positions
+        self.margin = np.array([c.limit_margin] * 6 + [c.limit_margin * (hi - lo)])  # (7,) motor positions
         self.max_step = c.max_velocity / c.rate_hz
         self._lock = threading.Lock()
         self._thread = None
-        self.halt_reason = self.halted_at = None  # why and when (clock) the arm halted
-        self.fault = None  # the fault that halted it, or None for a requested stop
         self.sent = 0  # frames sent
         n = len(MOTOR_IDS)
         self._position, self._velocity, self._torque = np.zeros(n), np.zeros(n), np.zeros(n)
         self._temperature, self._error, self._stamp = np.zeros((n, 2)), np.zeros(n, int), np.full(n, -np.inf)
-        self._reply_time = np.full(n, -np.inf)  # the bus's timestamp of each motor's last reply
-        self._target = self._command = None  # (7,) motor positions
-        self._mode, self._phase = "position", "off"  # phase: off, running, damping, disabled
+        self._phase = "off"  # off, running, damping, disabled
+        self._reset()
+
+    def _reset(self):
+        self.halt_reason = self.halted_at = None  # why and when (clock) the arm halted
+        self.fault = None  # the fault that halted it, or None for a requested stop
+        self._target = None  # (7,) motor positions
+        self._command = None  # (7,) the walk's position; None: the next position frame starts a run
+        self._last_sent = np.full(len(MOTOR_IDS), np.nan)  # last position frame of the run, NaN: none
+        self._mode, self._gravity_failed = "position", False
 
     # ----- what a caller may do
     def enable(self, loop=True, between=None):
-        """Enable every motor, wait for each to answer as normal, hold where the arm is, start the loop thread.
-        loop=False starts no thread: the caller then runs tick() itself (lock-step simulation), and `between`,
-        if given, is called while waiting for the answers (e.g. SimArm.poll)."""
-        if self._phase != "off":
+        """Check the motors' registers, clear a latched lost-communication error, refuse a joint beyond its limits
+        by more than the margin (EnableRefused, nothing enabled), enable every motor, hold where the arm is and
+        start the loop thread. loop=False starts no thread: the caller then runs tick() itself (lock-step), and
+        `between`, if given, is called while waiting for the motors' answers (e.g. SimArm.poll)."""
+        if self._phase in ("running", "damping") or self._thread is not None and self._thread.is_alive():
             raise RuntimeError("the arm is already enabled")
+        self._reset()
         self._drain()
-        for i in range(len(MOTOR_IDS)):
-            self._send(i, damiao.special(damiao.ENABLE))
-        deadline = time.monotonic() + self.config.enable_timeout
-        while time.monotonic() < deadline and not (np.isfinite(self._stamp).all() and (self._error == 1).all()):
-            if between is not None:
-                between()
-            self._receive(self._bus.recv(timeout=0.01), checks=False)
-        silent = [f"{NAMES[i]} ({MOTOR_IDS[i]:#04x})" for i in range(len(MOTOR_IDS)) if not np.isfinite(self._stamp[i])]
-        bad = [f"{NAMES[i]}: {damiao.ERRORS.get(e, hex(e))}" for i, e in enumerate(self._error)
-               if e != 1 and np.isfinite(self._stamp[i])]
-        if silent or bad:
-            for i in range(len(MOTOR_IDS)):
-                self._send(i, damiao.special(damiao.DISABLE))
-            raise ArmHalted("enable failed: " + "; ".join(
-                ([f"no answer from {', '.join(silent)}"] if silent else []) + bad))
-        self._command = np.clip(self._position, self.limits[:, 0], self.limits[:, 1])
-        self._target = self._command.copy()
-        self._last_sent = self._command.copy()
+        c = self.config
+        values = startup.read_registers(self._bus, MOTOR_IDS, between=between, timeout=c.enable_timeout)
+        problems = startup.register_problems(values, self.motors, MOTOR_IDS, LABELS, c.motor_timeout)
+        if problems:
+            raise EnableRefused("enable refused: " + "; ".join(problems))
+        self._ask(damiao.DISABLE, between)  # answered with position and error code, and enables nothing
+        lost = [i for i in range(7) if self._error[i] == damiao.LOST_COMMUNICATION]
+        for i in lost:  # latched by a bus cut or a host that stopped: cleared, as the motors need to be enabled
+            self._send(i, damiao.special(damiao.CLEAR_ERROR))
+        if lost:
+            self._ask(damiao.DISABLE, between)
+        problems = self._enable_problems()
+        if not problems:
+            self._ask(damiao.ENABLE, between)
+            problems = self._enable_problems(enabled=True)
+        if problems:
+            self._disable_all()
+            self._phase = "off"
+            raise EnableRefused("enable refused: " + "; ".join(problems))
+        self._target = np.clip(self._position, self.limits[:, 0], self.limits[:, 1])
         self._phase = "running"
         if loop:
             self._thread = threading.Thread(target=self._loop, name="yam-control", daemon=True)
@@ -172,20 +145,7 @@ class YAM:
     def check(self, joints, gripper):
         """The safety layer's verdict on a target without sending it: the (7,) target (joints, gripper opening)
         clipped onto the limits, or UnsafeCommand if it is not finite or beyond a limit by more than the margin."""
-        target = np.concatenate([np.asarray(joints, dtype=np.float64).reshape(-1), np.ravel([gripper]).astype(float)])
-        if target.shape != (7,):
-            raise UnsafeCommand(f"a command is 6 joint positions and a gripper opening, got {target.shape[0] - 1} "
-                                "joint values")
-        if not np.isfinite(target).all():
-            raise UnsafeCommand(f"refused a non-finite command {target.tolist()}")
-        m = self.config.limit_margin
-        limits = np.concatenate([JOINT_LIMITS, [[0.0, 1.0]]])
-        outside = np.flatnonzero((target < limits[:, 0] - m) | (target > limits[:, 1] + m))
-        if outside.size:
-            i = outside[0]
-            raise UnsafeCommand(f"refused {NAMES[i]} = {target[i]:.4f}, outside [{limits[i, 0]}, {limits[i, 1]}] "
-                                f"by more than the margin {m}")
-        return np.clip(target, limits[:, 0], limits[:, 1])
+        return safety.check_target(joints, gripper, JOINT_LIMITS, self.config.limit_margin, NAMES)
 
     def command(self, joints, gripper):
         """Set the target: joints (6,) rad, gripper opening in [0, 1]. Refused (UnsafeCommand) if not finite or
@@ -203,9 +163,13 @@ class YAM:
             self._mode = "passive"
 
     def hold(self):
-        """Back to position control, holding where the arm is now."""
+        """Back to position control, holding where the arm is now; UnsafeCommand (and still passive) if a joint
+        is beyond its limits by more than the margin."""
         self._check_running()
         with self._lock:
+            problem = self._outside(self._position)
+            if problem:
+                raise UnsafeCommand(f"hold refused: {problem}; move it back by hand")
             self._mode = "hold"
 
     def state(self):
@@ -220,7 +184,8 @@ class YAM:
     def halt(self, reason="halt requested"):
         """Stop now: the loop damps, then disables. Returns once done (or after a timeout)."""
         self._request_halt(reason, fault=False)
-        self._join()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=self.config.damping_seconds + 2.0)
 
     def close(self):
         """Halt (if running) and release the bus."""
@@ -238,6 +203,178 @@ class YAM:
         self.close()
 
     # ----- the loop
+    def _loop(self):
+        period = 1.0 / self.config.rate_hz
+        wake = self.clock()
+        while self.tick():
+            wake += period
+            delay = wake - self.clock()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                wake = self.clock()  # overran: start the schedule again rather than burst
+
+    def tick(self):
+        """One period of the loop, a state machine: running (read the replies, check them, send the commands),
+        then on any halt damping (from this same tick, for damping_seconds), then disabled. Returns False once
+        the motors are disabled."""
+        now = self.clock()
+        if self._phase == "running":
+            try:
+                self._read(halt_on_problems=True)
+                self._check_fresh(now)
+                if self.halt_reason is None:
+                    self._send_commands()
+            except UnsafeCommand as error:
+                self._request_halt(str(error))
+            except Exception as error:  # noqa: BLE001 - any crash of the tick halts the arm, damping
+                self._request_halt(f"control loop crashed: {error!r}")
+            if self.halt_reason is not None:  # no walk any more: replies are judged as under a hand
+                self._phase, self._damp_until, self._command = "damping", now + self.config.damping_seconds, None
+        if self._phase == "damping":
+            if now < self._damp_until:
+                self._damp()
+            else:
+                self._disable_all()
+        return self._phase in ("running", "damping")
+
+    def _damp(self):
+        """Damping frames to every motor, each on its own: one that fails to go out is tried again next tick."""
+        try:
+            self._read(halt_on_problems=False)  # the measured position, for the gravity feed-forward
+        except Exception:  # noqa: BLE001 - a failing bus must not stop the damping of the others
+            pass
+        tau = np.zeros(7)
+        if self.gravity is not None and not self._gravity_failed:
+            try:
+                tau = self._gravity_torque(self._position.copy())
+                if not np.isfinite(tau).all():
+                    raise FloatingPointError(f"gravity torque {tau}")
+            except Exception:  # noqa: BLE001 - a model that fails is not asked again; damping goes on without it
+                self._gravity_failed, tau = True, np.zeros(7)
+        for i in range(7):
+            try:
+                self._send_mit(i, 0.0, 0.0, 0.0, self.config.damping_kd[i], tau[i], None)
+            except Exception:  # noqa: BLE001
+                pass
+
+    def _send_commands(self):
+        c = self.config
+        with self._lock:
+            position = self._position.copy()
+            if self._mode == "hold":
+                self._target, self._mode, self._command = np.clip(position, *self.limits.T), "position", None
+            mode, target = self._mode, self._target.copy()
+        tau = self._gravity_torque(position) if self.gravity is not None else np.zeros(7)
+        if mode == "passive":
+            self._command = None
+            for i in range(7):
+                self._send_mit(i, 0.0, 0.0, 0.0, c.passive_kd[i], tau[i], position)
+            return
+        if self._command is None:  # a run starts where the arm is, not where it should be
+            problem = self._outside(position)
+            if problem:
+                raise UnsafeCommand(f"cannot start position control: {problem}")
+            self._command = position
+        self._command, velocity = safety.walk(self._command, target, position, self.max_step, c.rate_hz, c.kp, c.kd,
+                                              c.gripper_torque_limit / c.kp[6])
+        for i in range(7):
+            self._send_mit(i, self._command[i], velocity[i], c.kp[i], c.kd[i], tau[i], position)
+
+    def _send_mit(self, i, p, v, kp, kd, tau, measured):
+        """The last check before a frame goes out; one that fails it is not sent (UnsafeCommand: the arm halts)."""
+        c = self.config
+        finite = all(math.isfinite(x) for x in (p, v, kp, kd, tau))
+        tau_limit = c.gravity_torque_limit[i] if i < 6 else 0.0
+        if kp > 0:  # a position frame: the motor will pull toward p
+            reference = self._last_sent[i] if math.isfinite(self._last_sent[i]) else measured[i]
+            problem = safety.frame_problem(p, v, kp, kd, tau, reference, self.limits[i], self.max_step,
+                                           c.max_velocity, c.kp[i], c.kd[i], tau_limit)
+            if problem:
+                raise UnsafeCommand(f"{NAMES[i]} frame p={p} v={v} kp={kp} kd={kd} tau={tau} not sent: {problem}")
+            self._last_sent[i] = p
+        elif (not finite or v != 0 or abs(tau) > tau_limit + safety.TOLERANCE
+              or kd > max(c.damping_kd[i], c.passive_kd[i])):
+            raise UnsafeCommand(f"{NAMES[i]} damping frame v={v} kd={kd} tau={tau} not sent")
+        else:
+            self._last_sent[i] = np.nan  # no position commanded: the next position frame starts from the measured one
+        self._send(i, damiao.encode_mit(self.motors[i], p, v, kp, kd, tau))
+
+    def _gravity_torque(self, position):
+        c = self.config
+        tau = np.zeros(7)
+        tau[:6] = np.clip(self.gravity(position[:6]), -np.array(c.gravity_torque_limit), c.gravity_torque_limit)
+        return tau
+
+    # ----- replies
+    def _read(self, halt_on_problems):
+        while (message := self._bus.recv(timeout=0)) is not None:
+            problem = self._receive(message, checks=True)
+            if problem and halt_on_problems:
+                self._request_halt(problem)
+
+    def _receive(self, message, checks):
+        """Take a reply into the state; returns what is wrong with it (and leaves the state alone), or None.
+        Frames that are no reply of ours (extended IDs, remote or error frames, other IDs) are passed over."""
+        i = message.arbitration_id - damiao.REPLY_OFFSET - MOTOR_IDS[0]
+        if message.is_extended_id or message.is_remote_frame or message.is_error_frame or not 0 <= i < 7:
+            return None
+        name = LABELS[i]
+        if message.dlc != 8 or len(message.data) != 8:
+            return f"corrupted reply from {name}: {message.dlc} bytes instead of 8"
+        reply = damiao.decode_reply(self.motors[i], message.data)
+        if reply.motor_id != MOTOR_IDS[i] & 0xF:
+            return f"corrupted reply on {message.arbitration_id:#05x}: it names motor {reply.motor_id:#x}, not {name}"
+        stamp = message.timestamp + (self.clock() - self.bus_clock())  # the bus's time of the reply, on our clock
+        if checks:
+            if reply.error != 1:
+                return f"{name} reported error {reply.error:#x} ({damiao.ERRORS.get(reply.error, 'unknown')})"
+            elapsed = stamp - self._stamp[i]  # under the loop's walk, or a hand's (passive, or before a run starts)
+            fastest = self.config.max_velocity if self._command is not None else self.config.hand_velocity
+            if abs(reply.position - self._position[i]) > fastest * elapsed + JUMP_TOLERANCE:
+                return (f"implausible reply from {name}: position jumped from {self._position[i]:.3f} to "
+                        f"{reply.position:.3f} rad in {1000 * elapsed:.0f} ms")
+        with self._lock:
+            self._position[i], self._velocity[i], self._torque[i] = reply.position, reply.velocity, reply.torque
+            self._temperature[i] = reply.mosfet_temperature, reply.rotor_temperature
+            self._error[i], self._stamp[i] = reply.error, stamp
+        return None
+
+    def _check_fresh(self, now):
+        age = now - self._stamp
+        i = int(np.argmax(age))
+        if age[i] > self.config.reply_timeout:
+            self._request_halt(f"no reply from {LABELS[i]} for {1000 * age[i]:.0f} ms "
+                               f"(deadline {1000 * self.config.reply_timeout:.0f} ms)")
+
+    # ----- enabling
+    def _ask(self, code, between):
+        """Send a special frame to every motor and wait (enable_timeout) for each to answer, or to answer as
+        enabled for ENABLE."""
+        self._stamp[:] = -np.inf
+        for i in range(7):
+            self._send(i, damiao.special(code))
+        deadline = time.monotonic() + self.config.enable_timeout
+        while time.monotonic() < deadline and not (np.isfinite(self._stamp).all() and (
+                code != damiao.ENABLE or (self._error == 1).all())):
+            if between is not None:
+                between()
+            message = self._bus.recv(timeout=0.01)
+            if message is not None:
+                self._receive(message, checks=False)
+
+    def _enable_problems(self, enabled=False):
+        c = self.config
+        problems = startup.answer_problems(self._stamp, self._error, self.clock(), LABELS, enabled,
+                                           c.enable_timeout + c.reply_timeout)
+        if not problems and (problem := self._outside(self._position)):
+            problems.append(f"{problem}; move it back by hand")
+        return problems
+
+    def _outside(self, position):
+        return safety.outside(position, self.limits, self.margin, NAMES)
+
+    # ----- sending
     def _check_running(self):
         if self.halt_reason:
             raise ArmHalted(self.halt_reason)
@@ -251,51 +388,6 @@ class YAM:
             if fault:
                 self.fault = reason
 
-    def _join(self):
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=self.config.damping_seconds + 2.0)
-
-    def _loop(self):
-        period = 1.0 / self.config.rate_hz
-        wake = self.clock()
-        while self.tick():
-            wake += period
-            delay = wake - self.clock()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                wake = self.clock()  # overran: start the schedule again rather than burst
-
-    def tick(self):
-        """One period of the loop: read the replies, check them, send the seven commands; after a halt, the
-        damping frames, then the disable frames. Returns False once the motors are disabled."""
-        try:
-            if self._phase == "running":
-                while (message := self._bus.recv(timeout=0)) is not None:
-                    self._receive(message)
-                self._check_fresh()
-                if self.halt_reason is None:
-                    try:
-                        self._send_commands()
-                    except UnsafeCommand as error:
-                        self._request_halt(str(error))
-            if self._phase == "running" and self.halt_reason is not None:
-                self._phase, self._damp_until = "damping", self.clock() + self.config.damping_seconds
-            if self._phase == "damping":
-                self._drain()
-                if self.clock() < self._damp_until:
-                    for i in range(7):
-                        self._send(i, damiao.encode_mit(self.motor_types[i], 0.0, 0.0, 0.0,
-                                                        self.config.damping_kd[i], 0.0))
-                else:
-                    self._disable_all()
-        except Exception as error:  # noqa: BLE001 - any crash of the loop halts the arm
-            self._request_halt(f"control loop crashed: {error!r}")
-            if self._phase != "running":  # the halt itself failed: disable at once
-                self._disable_all()
-            self._phase = "damping" if self._phase == "running" else self._phase
-        return self._phase in ("running", "damping")
-
     def _disable_all(self):
         self._phase = "disabled"
         for i in range(7):
@@ -303,81 +395,6 @@ class YAM:
                 self._send(i, damiao.special(damiao.DISABLE))
             except Exception:  # noqa: BLE001 - the other motors still get theirs
                 pass
-
-    def _receive(self, message, checks=True):
-        if message is None or not 0 <= message.arbitration_id - damiao.REPLY_OFFSET - 1 < len(MOTOR_IDS):
-            return
-        i = message.arbitration_id - damiao.REPLY_OFFSET - 1
-        name = f"{NAMES[i]} ({MOTOR_IDS[i]:#04x})"
-        if message.dlc != 8 or len(message.data) != 8:
-            return self._request_halt(f"corrupted reply from {name}: {message.dlc} bytes instead of 8")
-        reply = damiao.decode_reply(self.motor_types[i], message.data)
-        if reply.motor_id != MOTOR_IDS[i] & 0xF:
-            return self._request_halt(f"corrupted reply on {message.arbitration_id:#05x}: it names motor "
-                                      f"{reply.motor_id:#x}, not {name}")
-        now = self.clock()
-        if checks:
-            if reply.error != 1:
-                return self._request_halt(f"{name} reported error {reply.error:#x} "
-                                          f"({damiao.ERRORS.get(reply.error, 'unknown')})")
-            v_max = damiao.MOTORS[self.motor_types[i]][1]
-            elapsed = message.timestamp - self._reply_time[i]  # between the bus's timestamps of the two replies
-            if abs(reply.position - self._position[i]) > v_max * elapsed + 0.05:
-                return self._request_halt(f"implausible reply from {name}: position jumped from "
-                                          f"{self._position[i]:.3f} to {reply.position:.3f} rad")
-        with self._lock:
-            self._position[i], self._velocity[i], self._torque[i] = reply.position, reply.velocity, reply.torque
-            self._temperature[i] = reply.mosfet_temperature, reply.rotor_temperature
-            self._error[i], self._stamp[i], self._reply_time[i] = reply.error, now, message.timestamp
-
-    def _check_fresh(self):
-        age = self.clock() - self._stamp
-        i = int(np.argmax(age))
-        if age[i] > self.config.reply_timeout:
-            self._request_halt(f"no reply from {NAMES[i]} ({MOTOR_IDS[i]:#04x}) for {1000 * age[i]:.0f} ms "
-                               f"(deadline {1000 * self.config.reply_timeout:.0f} ms)")
-
-    def _send_commands(self):
-        c = self.config
-        with self._lock:
-            if self._mode == "hold":
-                self._target, self._mode = np.clip(self._position, self.limits[:, 0], self.limits[:, 1]), "position"
-            mode, target, position = self._mode, self._target.copy(), self._position.copy()
-        tau = np.zeros(7)
-        if self.gravity is not None:
-            tau[:6] = np.clip(self.gravity(position[:6]), -np.array(c.gravity_torque_limit), c.gravity_torque_limit)
-        if mode == "passive" or not np.isfinite(self._last_sent).all():
-            self._command = np.clip(position, self.limits[:, 0], self.limits[:, 1])
-        if mode == "passive":
-            for i in range(7):
-                self._send_mit(i, self._command[i], 0.0, 0.0, c.passive_kd[i], tau[i])
-            return
-        step = np.clip(target - self._command, -self.max_step, self.max_step)
-        self._command = self._command + step
-        velocity = step * c.rate_hz
-        for i in range(7):
-            self._send_mit(i, self._command[i], velocity[i], c.kp[i], c.kd[i], tau[i])
-
-    def _send_mit(self, i, p, v, kp, kd, tau):
-        """The last check before a command frame goes out; a frame that fails it is not sent, and the arm halts."""
-        c = self.config
-        finite = all(math.isfinite(x) for x in (p, v, kp, kd, tau))
-        if kp > 0:  # a position frame: the motor will pull toward p
-            tolerance = 1e-9
-            problem = (not finite and "not finite"
-                       or not self.limits[i, 0] - tolerance <= p <= self.limits[i, 1] + tolerance and "outside the limits"
-                       or abs(p - self._last_sent[i]) > self.max_step + tolerance and "a larger step than allowed"
-                       or abs(v) > c.max_velocity + tolerance and "too fast"
-                       or (kp > c.kp[i] or kd > c.kd[i]) and "gains above the configured ones"
-                       or i < 6 and abs(tau) > c.gravity_torque_limit[i] and "too much feed-forward torque")
-            if problem:
-                raise UnsafeCommand(f"{NAMES[i]} frame p={p} v={v} kp={kp} kd={kd} tau={tau} not sent: {problem}")
-            self._last_sent[i] = p
-        elif not finite or v != 0:
-            raise UnsafeCommand(f"{NAMES[i]} damping frame v={v} kd={kd} tau={tau} not sent")
-        else:
-            self._last_sent[i] = np.nan  # no position commanded: the next position frame starts from the measured one
-        self._send(i, damiao.encode_mit(self.motor_types[i], p, v, kp, kd, tau))
 
     def _send(self, i, data):
         import can

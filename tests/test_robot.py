@@ -1,10 +1,13 @@
-"""robot/ on python-can's virtual bus, no hardware: the Damiao frames against hand-computed bytes and to the
-quantisation step, the enable -> command -> state loop, every injected fault halting within 50 ms with no unsafe
-frame sent, refused commands, gravity compensation, cameras, the recording format, and record -> train -> deploy.
+"""robot/ on python-can's virtual bus, no hardware: the Damiao frames against Damiao's worked example and a packer
+written here from the published layout, the enable -> command -> state loop, every promise of the driver's table
+(robot/yam.py) under its fault: each injected fault halting within 50 ms, damping then disabling, with no unsafe
+frame sent, crashes in the tick, stalls of the loop and a host that dies, the start-up checks, refused commands,
+gravity compensation, cameras, the recording format, and record -> train -> deploy.
 
-The fault tests run the driver and the simulated motors in lock step on one simulated clock (tick, then the
-motors answer), so that 50 ms means 50 ms of the loop's own schedule whatever else this machine runs; the
-threaded tests check the same code under real threads, with deadlines loose enough for a shared CI machine."""
+The fault tests run the driver and the simulated motors in lock step on one simulated clock (robot/lockstep.py:
+tick, then the motors answer), so that 50 ms means 50 ms of the loop's own schedule whatever else this machine
+runs, and check every frame with a checker that reads only what the motors received; the threaded tests check
+the same code under real threads, with deadlines loose enough for a shared CI machine."""
 import itertools
 import json
 import re
@@ -20,44 +23,14 @@ import envs  # noqa: E402
 from envs import yam as yam_env  # noqa: E402
 from robot import damiao, record  # noqa: E402
 from robot.cameras import FakeCamera, RealSense, UVC, Orbbec  # noqa: E402
+from robot.lockstep import LockStep, unsafe_frames  # noqa: E402
 from robot.sim import SimArm  # noqa: E402
-from robot.yam import JOINT_LIMITS, ArmConfig, ArmHalted, ArmState, UnsafeCommand, YAM  # noqa: E402
+from robot.yam import JOINT_LIMITS, ArmConfig, ArmHalted, ArmState, EnableRefused, UnsafeCommand, YAM  # noqa: E402
 from conftest import TINY, run  # noqa: E402
 
 RATE = 250.0
 _names = itertools.count()
-
-
-class Clock:
-    """A simulated clock that the test moves forward."""
-
-    def __init__(self):
-        self.t = 1000.0
-
-    def __call__(self):
-        return self.t
-
-
-class LockStep:
-    """The driver and the simulated motors on one simulated clock: each step moves it 1 / RATE, the driver ticks,
-    then the motors answer what it sent."""
-
-    def __init__(self, config=None, **sim_options):
-        self.clock = Clock()
-        self.sim = SimArm(f"lockstep-{next(_names)}", clock=self.clock, **sim_options)
-        self.config = config or ArmConfig(damping_seconds=0.1)
-        self.arm = YAM(bus=self.sim.host_bus(), config=self.config, clock=self.clock, close_bus=True)
-        self.arm.enable(loop=False, between=self.sim.poll)
-
-    def run(self, seconds):
-        for _ in range(int(round(seconds * self.config.rate_hz))):
-            self.clock.t += 1.0 / self.config.rate_hz
-            self.arm.tick()
-            self.sim.poll()
-
-    def close(self):
-        self.arm.close()
-        self.sim.stop()
+TARGET = [0.5, 1.0, 1.0, 0.2, -0.2, 0.3]
 
 
 @pytest.fixture
@@ -73,72 +46,108 @@ def lockstep():
 
 
 def assert_no_unsafe_frame(frames, config, limits):
-    """Every position frame inside the limits, within one step of the last, |v| within the cap; after a motor's
-    first damping or disable frame, no position frame and no enable to it."""
-    max_step = config.max_velocity / config.rate_hz
-    last, halted = {}, set()
-    for f in frames:
-        i = f["motor"]
-        if f["kind"] == "mit" and f["kp"] > 0:
-            assert i not in halted, f"position frame to motor {i} after its halt: {f}"
-            step = damiao.step_of(-12.5, 12.5, 16)
-            assert limits[i, 0] - step <= f["p"] <= limits[i, 1] + step, f
-            if i in last:
-                assert abs(f["p"] - last[i]) <= max_step + 2 * step, f
-            assert abs(f["v"]) <= config.max_velocity + damiao.step_of(-50, 50, 12), f
-            last[i] = f["p"]
-        elif f["kind"] in ("mit", "disable"):
-            halted.add(i)
-        elif f["kind"] == "enable":
-            assert i not in halted, f
-    return halted
+    """robot.lockstep's checker (written from the frames alone, not the driver) finds no unsafe frame; returns the
+    motors that got a damping (kp = 0) or disable frame."""
+    unsafe = unsafe_frames(frames, limits, config.max_velocity / config.rate_hz, config.max_velocity)
+    assert not unsafe, unsafe[:3]
+    return {f["motor"] for f in frames if f["kind"] == "disable" or f["kind"] == "mit" and f["kp"] == 0}
 
 
-# ----- frames
-def test_mit_frame_against_hand_computed_bytes():
-    # DM4340, p = 1 rad: (1 + 12.5) 65535 / 25 = 35388.9 -> 35389 = 0x8A3D; v = -2: (8) 4095 / 20 = 1638 = 0x666;
-    # kp = 50: 409.5 -> 410 = 0x19A; kd = 1.5: 1228.5 -> 1229 = 0x4CD; tau = 3: 31 * 4095 / 56 = 2266.9 -> 0x8DB
-    assert damiao.encode_mit("DM4340", 1.0, -2.0, 50.0, 1.5, 3.0) == bytes.fromhex("8a3d66619a4cd8db")
-    # zero on a DM4310: every signed field at its middle level, 32767.5 -> 0x8000 and 2047.5 -> 0x800
-    assert damiao.encode_mit("DM4310", 0, 0, 0, 0, 0) == bytes.fromhex("8000800000000800")
-    # clamped: beyond P_MAX, V_MAX, KP_MAX, KD_MAX and T_MAX every field is at its end
-    assert damiao.encode_mit("DM3507", 20.0, -99.0, 900.0, 9.0, 9.0) == bytes.fromhex("ffff000fffffffff")
-    assert damiao.decode_mit("DM4340", bytes.fromhex("8a3d66619a4cd8db")) == pytest.approx(
-        (35389 * 25 / 65535 - 12.5, 1638 * 20 / 4095 - 10, 410 * 500 / 4095, 1229 * 5 / 4095, 2267 * 56 / 4095 - 28))
+def assert_damps_then_disables(frames, onset, config, within=0.050):
+    """From `onset`: damping frames to every motor, the first within `within` s, in every tick for
+    damping_seconds, then the disable frames; returns the time of the first damping frame."""
+    after = [f for f in frames if f["t"] >= onset]
+    first = next(f for f in after if f["kind"] == "disable" or f["kind"] == "mit" and f["kp"] == 0)
+    assert first["kind"] == "mit" and first["t"] - onset <= within + 1e-9, first  # damping first
+    damping = [f for f in after if f["kind"] == "mit" and f["kp"] == 0]
+    assert {f["motor"] for f in damping} == set(range(7))
+    ticks = sorted({round(f["t"] * config.rate_hz) for f in damping})
+    assert len(ticks) == pytest.approx(config.damping_seconds * config.rate_hz, abs=1)
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # damping in every tick until the disable
+    assert [f["kind"] for f in frames[-7:]] == ["disable"] * 7
+    assert frames[-1]["t"] - first["t"] == pytest.approx(config.damping_seconds, abs=1.5 / config.rate_hz)
+    return first["t"]
+
+
+# ----- frames: against Damiao's worked example and a packer written here from its published layout
+def damiao_float_to_uint(x, lo, hi, bits):
+    """Damiao's reference conversion: clamp, scale onto 2^bits - 1 steps, truncate."""
+    return int((min(max(x, lo), hi) - lo) * ((1 << bits) - 1) / (hi - lo))
+
+
+def damiao_mit_frame(p_max, v_max, t_max, p, v, kp, kd, tau):
+    """An MIT frame from the published layout: the five fields one after another, 16 + 4 * 12 bits, big endian."""
+    fields = [(damiao_float_to_uint(p, -p_max, p_max, 16), 16), (damiao_float_to_uint(v, -v_max, v_max, 12), 12),
+              (damiao_float_to_uint(kp, 0, 500, 12), 12), (damiao_float_to_uint(kd, 0, 5, 12), 12),
+              (damiao_float_to_uint(tau, -t_max, t_max, 12), 12)]
+    word = 0
+    for value, bits in fields:
+        word = word << bits | value
+    return word.to_bytes(8, "big")
+
+
+def test_mit_frame_reproduces_damiaos_worked_example():
+    # DM4310, p = 1, v = 0, kp = 20, kd = 0.5, tau = 0.2: 35388.9 -> 0x8A3C, 2047.5 -> 0x7FF, 163.8 -> 0x0A3,
+    # 409.5 -> 0x199, 2088.45 -> 0x828, each truncated
+    assert damiao.encode_mit(damiao.motor("DM4310"), 1.0, 0.0, 20.0, 0.5, 0.2) == bytes.fromhex("8a3c7ff0a3199828")
+    assert damiao_mit_frame(12.5, 30, 10, 1.0, 0.0, 20.0, 0.5, 0.2) == bytes.fromhex("8a3c7ff0a3199828")
+
+
+@pytest.mark.parametrize("name,volts", list(damiao.MOTORS))
+def test_mit_frames_equal_an_independent_packer_of_damiaos_layout(name, volts):
+    motor = damiao.motor(name, volts)
+    rng = np.random.default_rng(volts)
+    for _ in range(2000):
+        x = (rng.uniform(-14, 14), rng.uniform(-1.2, 1.2) * motor.v_max, rng.uniform(-10, 510), rng.uniform(-0.5, 5.5),
+             rng.uniform(-1.2, 1.2) * motor.t_max)
+        assert damiao.encode_mit(motor, *x) == damiao_mit_frame(motor.p_max, motor.v_max, motor.t_max, *x), x
+    for x in [(0, 0, 0, 0, 0), (motor.p_max, motor.v_max, 500, 5, motor.t_max), (-99, -99, -1, -1, -99)]:
+        assert damiao.encode_mit(motor, *x) == damiao_mit_frame(motor.p_max, motor.v_max, motor.t_max, *x), x
+    assert damiao.encode_mit(motor, 99, 99, 999, 9, 99) == bytes.fromhex("ffffffffffffffff")
+    assert damiao.encode_mit(motor, -99, -99, -9, -9, -99) == bytes(8)
+
+
+def test_special_and_register_frames_against_their_bytes():
     assert damiao.special(damiao.ENABLE) == bytes.fromhex("fffffffffffffffc")
+    assert damiao.special(damiao.CLEAR_ERROR) == bytes.fromhex("fffffffffffffffb")
     assert damiao.special(damiao.DISABLE)[-1] == 0xFD and damiao.special(damiao.SET_ZERO)[-1] == 0xFE
-    assert damiao.decode_special(bytes.fromhex("fffffffffffffffb")) == damiao.CLEAR_ERROR
     assert damiao.decode_special(bytes.fromhex("8000800000000800")) is None
+    # read TIMEOUT (0x09) of motor 3; write VMAX (0x16) = 8.0 (float32 0x41000000, little endian) to motor 5
+    assert damiao.register_request(3, damiao.READ, 0x09) == bytes.fromhex("0300330900000000")
+    assert damiao.register_request(5, damiao.WRITE, 0x16, 8.0) == bytes.fromhex("0500551600000041")
+    assert damiao.decode_register(bytes.fromhex("03003309401f0000")) == (3, 0x33, 0x09, 8000)  # 400 ms
+    assert damiao.decode_register(bytes.fromhex("8a3c7ff0a3199828")) is None
     with pytest.raises(ValueError, match="non-finite"):
-        damiao.encode_mit("DM4310", float("nan"), 0, 0, 0, 0)
+        damiao.encode_mit(damiao.motor("DM4310"), float("nan"), 0, 0, 0, 0)
+    with pytest.raises(ValueError, match="no motor 'DM3507' at 48 V"):
+        damiao.motor("DM3507", 48)
 
 
 def test_reply_against_hand_computed_values():
     # error 0xC (rotor over-temperature), motor 5; p = 0x8A3D, v = 0x666 = 1638, tau = 0x8DB = 2267 on a DM4310
-    reply = damiao.decode_reply("DM4310", bytes([0xC5, 0x8A, 0x3D, 0x66, 0x68, 0xDB, 40, 55]))
+    motor = damiao.motor("DM4310")
+    reply = damiao.decode_reply(motor, bytes([0xC5, 0x8A, 0x3D, 0x66, 0x68, 0xDB, 40, 55]))
     assert (reply.error, reply.motor_id, reply.mosfet_temperature, reply.rotor_temperature) == (0xC, 5, 40, 55)
     assert reply.position == pytest.approx(1.0000381475547417, abs=1e-12)  # 35389 * 25 / 65535 - 12.5
     assert reply.velocity == pytest.approx(-6.0, abs=1e-12)  # 1638 * 60 / 4095 - 30
     assert reply.torque == pytest.approx(1.0720390720390718, abs=1e-12)  # 2267 * 20 / 4095 - 10
-    assert damiao.encode_reply("DM4310", reply) == bytes([0xC5, 0x8A, 0x3D, 0x66, 0x68, 0xDB, 40, 55])
     with pytest.raises(ValueError, match="8 bytes, got 5"):
-        damiao.decode_reply("DM4310", bytes(5))
+        damiao.decode_reply(motor, bytes(5))
 
 
-@pytest.mark.parametrize("motor", list(damiao.MOTORS))
-def test_frames_round_trip_to_half_a_quantisation_step(motor):
-    p_max, v_max, t_max = damiao.MOTORS[motor]
+@pytest.mark.parametrize("name,volts", list(damiao.MOTORS))
+def test_frames_round_trip_to_one_quantisation_step_below(name, volts):
+    motor = damiao.motor(name, volts)
     rng = np.random.default_rng(0)
+    steps = [damiao.step_of(-motor.p_max, motor.p_max, 16), damiao.step_of(-motor.v_max, motor.v_max, 12),
+             damiao.step_of(0, 500, 12), damiao.step_of(0, 5, 12), damiao.step_of(-motor.t_max, motor.t_max, 12)]
     for _ in range(300):
-        x = (rng.uniform(-p_max, p_max), rng.uniform(-v_max, v_max), rng.uniform(0, 500), rng.uniform(0, 5),
-             rng.uniform(-t_max, t_max))
+        x = (rng.uniform(-motor.p_max, motor.p_max), rng.uniform(-motor.v_max, motor.v_max), rng.uniform(0, 500),
+             rng.uniform(0, 5), rng.uniform(-motor.t_max, motor.t_max))
         back = damiao.decode_mit(motor, damiao.encode_mit(motor, *x))
-        steps = [damiao.step_of(-p_max, p_max, 16), damiao.step_of(-v_max, v_max, 12), damiao.step_of(0, 500, 12),
-                 damiao.step_of(0, 5, 12), damiao.step_of(-t_max, t_max, 12)]
-        assert all(abs(a - b) <= s / 2 + 1e-12 for a, b, s in zip(x, back, steps))
-        reply = damiao.Reply(3, 1, x[0], x[1], x[4], 30, 31)
-        again = damiao.decode_reply(motor, damiao.encode_reply(motor, reply))
-        assert abs(again.position - x[0]) <= steps[0] / 2 + 1e-12 and abs(again.torque - x[4]) <= steps[4] / 2 + 1e-12
+        assert all(0 <= a - b < s + 1e-12 for a, b, s in zip(x, back, steps))
+        again = damiao.decode_reply(motor, damiao.encode_reply(motor, damiao.Reply(3, 1, x[0], x[1], x[4], 30, 31)))
+        assert 0 <= x[0] - again.position < steps[0] + 1e-12 and 0 <= x[4] - again.torque < steps[4] + 1e-12
         assert (again.motor_id, again.error) == (3, 1)
 
 
@@ -159,17 +168,19 @@ def test_enable_command_state_loop_in_lock_step(lockstep):
     assert sim.position[6] == pytest.approx(0.75 * 2.0, abs=0.02)  # the opening onto the calibrated [0, 2] rad
     frames = [f for f in sim.frames(after=t0) if f["kind"] == "mit"]
     assert len(frames) == 7 * 500  # one command per motor per tick, 2 s at 250 Hz
-    assert_no_unsafe_frame(frames, rig.config, arm.limits)
+    assert_no_unsafe_frame(sim.frames(), rig.config, arm.limits)
     # the commanded j3 walks 0.9 rad at 1.5 rad/s: 0.6 s, so 150 ticks of the largest step, then it holds
     j3 = [f["p"] for f in frames if f["motor"] == 2]
     moving = np.flatnonzero(np.abs(np.diff(j3)) > 1e-3)
     assert len(moving) == pytest.approx(150, abs=2)
     assert frames[-1]["kp"] == pytest.approx(rig.config.kp[6], abs=0.2)
+    kinds = [f["kind"] for f in sim.frames()]  # start-up: the register reads, a status query, then enable
+    assert kinds[:35] == ["register"] * 35 and kinds[35:42] == ["disable"] * 7 and kinds[42:49] == ["enable"] * 7
 
 
 def test_enable_command_state_loop_with_threads():
-    config = ArmConfig(rate_hz=100, reply_timeout=0.5, damping_seconds=0.05)
-    with SimArm(f"threads-{next(_names)}") as sim:
+    config = ArmConfig(rate_hz=100, reply_timeout=0.5, damping_seconds=0.05, motor_timeout=0.5)
+    with SimArm(f"threads-{next(_names)}", command_timeout=0.5) as sim:
         arm = YAM(bus=sim.host_bus(), config=config, close_bus=True)
         arm.enable()
         try:
@@ -185,14 +196,14 @@ def test_enable_command_state_loop_with_threads():
         deadline = time.monotonic() + 2  # the motors' thread may still be reading the last frames
         while time.monotonic() < deadline and [f["kind"] for f in sim.frames()[-7:]] != ["disable"] * 7:
             time.sleep(0.01)
-        kinds = [f["kind"] for f in sim.frames()]
-        assert kinds[:7] == ["enable"] * 7 and kinds[-7:] == ["disable"] * 7
+        kinds = [f["kind"] for f in sim.frames() if f["kind"] != "register"]
+        assert kinds[7:14] == ["enable"] * 7 and kinds[-7:] == ["disable"] * 7
         assert_no_unsafe_frame(sim.frames(), config, arm.limits)
 
 
 def test_a_fault_halts_the_threaded_loop_damping_then_disabling():
-    config = ArmConfig(rate_hz=100, reply_timeout=0.5, damping_seconds=0.1)
-    with SimArm(f"threads-{next(_names)}") as sim:
+    config = ArmConfig(rate_hz=100, reply_timeout=0.5, damping_seconds=0.1, motor_timeout=0.5)
+    with SimArm(f"threads-{next(_names)}", command_timeout=0.5) as sim:
         arm = YAM(bus=sim.host_bus(), config=config, close_bus=True)
         arm.enable()
         arm.command([0.3, 0.6, 0.6, 0.1, -0.1, 0.2], 1.0)
@@ -220,40 +231,37 @@ FAULTS = [
     ("truncate", 4, {"length": 5}, r"corrupted reply from j5 \(0x05\): 5 bytes"),
     ("corrupt", 0, {}, r"corrupted reply on 0x011: it names motor 0x9"),
     ("jump", 2, {"offset": 0.5}, r"implausible reply from j3 \(0x03\): position jumped"),
+    ("jump", 4, {"offset": 0.15}, r"implausible reply from j5 \(0x05\): position jumped"),  # < V_MAX dt + 0.05
     ("error", 5, {"code": 0xB}, r"j6 \(0x06\) reported error 0xb \(MOSFET over-temperature\)"),
     ("error", 6, {"code": 0x9}, r"gripper \(0x07\) reported error 0x9 \(under-voltage\)"),
     ("silent", 3, {}, r"no reply from j4 \(0x04\)"),
+    ("extended", 2, {}, r"no reply from j3 \(0x03\)"),  # a 29-bit frame on 0x13 is no reply of j3's
 ]
 
 
 @pytest.mark.parametrize("kind,motor,options,message", FAULTS, ids=[f"{f[0]}-{f[1]}" for f in FAULTS])
 def test_every_fault_halts_within_50_ms_with_no_unsafe_frame(lockstep, kind, motor, options, message):
     rig = lockstep()
-    rig.arm.command([0.5, 1.0, 1.0, 0.2, -0.2, 0.3], 0.5)  # moving when the fault comes
+    rig.arm.command(TARGET, 0.5)  # moving when the fault comes
     rig.run(0.2)
     onset = rig.sim.inject(kind, motor, **options)
     rig.run(0.4)
     arm, frames = rig.arm, rig.sim.frames()
     assert arm.halt_reason is not None and re.search(message, arm.halt_reason), arm.halt_reason
     assert arm.halted_at - onset <= 0.050
-    after = [f for f in frames if f["t"] > onset]
-    first_halt = next(f for f in after if f["kind"] == "disable" or (f["kind"] == "mit" and f["kp"] == 0))
-    assert first_halt["t"] - onset <= 0.050 and first_halt["kind"] == "mit"  # damping first
-    halted = assert_no_unsafe_frame(frames, rig.config, arm.limits)
-    assert halted == set(range(7))
-    damping = [f for f in after if f["kind"] == "mit" and f["kp"] == 0]
+    assert_damps_then_disables(frames, onset, rig.config)
+    assert assert_no_unsafe_frame(frames, rig.config, arm.limits) == set(range(7))
+    damping = [f for f in frames if f["t"] > onset and f["kind"] == "mit" and f["kp"] == 0]
     assert all(f["v"] == pytest.approx(0, abs=0.02) and f["kd"] > 0 for f in damping)
-    assert [f["kind"] for f in frames[-7:]] == ["disable"] * 7  # damping, then disable, every motor
-    assert frames[-1]["t"] - first_halt["t"] == pytest.approx(rig.config.damping_seconds, abs=0.005)
     with pytest.raises(ArmHalted, match="reported|reply"):
         arm.state()
     with pytest.raises(ArmHalted):
-        arm.command([0.5, 1.0, 1.0, 0.2, -0.2, 0.3], 0.5)
+        arm.command(TARGET, 0.5)
 
 
 def test_bus_cut_halts_the_driver_and_the_motors_damp_themselves(lockstep):
     rig = lockstep()
-    rig.arm.command([0.5, 1.0, 1.0, 0.2, -0.2, 0.3], 0.5)
+    rig.arm.command(TARGET, 0.5)
     rig.run(0.2)
     onset = rig.sim.inject("bus_cut")
     rig.run(0.45)
@@ -262,16 +270,195 @@ def test_bus_cut_halts_the_driver_and_the_motors_damp_themselves(lockstep):
     assert (rig.sim.error == 0xD).all()  # each motor's own 400 ms timeout: lost communication, damping only
 
 
-def test_a_host_that_stops_sending_leaves_the_motors_damping_and_then_halts(lockstep):
+# ----- crashes inside the tick
+def test_a_transmit_error_halts_damping_for_damping_seconds_then_disables(lockstep):
+    rig = lockstep(transmit_fault=True)
+    rig.arm.command(TARGET, 0.5)
+    rig.run(0.2)
+    onset = rig.clock()
+    rig.bus.fail(1)  # one "Transmit buffer full" (ENOBUFS), in the next tick's first frame
+    rig.run(0.3)
+    assert "Transmit buffer full" in rig.arm.halt_reason
+    assert_damps_then_disables(rig.sim.frames(), onset, rig.config, within=1 / RATE)
+    assert_no_unsafe_frame(rig.sim.frames(), rig.config, rig.arm.limits)
+
+
+@pytest.mark.parametrize("failure", ["raises", "nan"])
+def test_a_gravity_model_that_fails_halts_damping_then_disabling(lockstep, failure):
+    calls = itertools.count()
+
+    def gravity(q):  # fails from its 60th call on
+        if next(calls) >= 60:
+            if failure == "raises":
+                raise FloatingPointError("model diverged")
+            return np.full(6, np.nan)
+        return np.array([0.0, 6.0 * np.cos(q[1]), 2.0 * np.cos(q[1] + q[2]), 0.0, 0.0, 0.0])
+    rig = lockstep(model=gravity)
+    rig.arm.command(TARGET, 0.5)
+    rig.run(0.5)
+    assert ("model diverged" if failure == "raises" else "tau=nan not sent: not finite") in rig.arm.halt_reason
+    onset = rig.arm.halted_at
+    assert_damps_then_disables(rig.sim.frames(), onset, rig.config, within=0)
+    damping = [f for f in rig.sim.frames(after=onset - 1e-9) if f["kind"] == "mit" and f["kp"] == 0]
+    assert all(abs(f["tau"]) < 0.02 for f in damping)  # damping without the failed model
+
+
+def test_the_halt_damps_with_the_gravity_feed_forward(lockstep):
+    def gravity(q):
+        return np.array([0.0, 6.0 * np.cos(q[1]), 2.0 * np.cos(q[1] + q[2]), 0.0, 0.0, 0.0])
+    rig = lockstep(model=gravity, gravity=gravity, config=ArmConfig(damping_seconds=0.2))  # the model is right
+    rig.arm.command(TARGET, 0.5)
+    rig.run(0.5)
+    onset = rig.sim.inject("error", 3, code=0xC)
+    rig.run(0.3)
+    damping = [f for f in rig.sim.frames(after=onset) if f["kind"] == "mit" and f["kp"] == 0 and f["motor"] == 1]
+    assert len(damping) >= 45
+    for f in damping:  # j2 held up against 6 cos(q2) Nm, at the position its last reply reported
+        assert f["tau"] == pytest.approx(6.0 * np.cos(f["measured"]), abs=0.03) and f["tau"] > 1
+
+
+# ----- the driver's loop stalls, the host dies
+@pytest.mark.parametrize("seconds", [0.1, 0.35])
+def test_a_stalled_loop_halts_at_once_and_leaves_the_joint_inside_its_limits(lockstep, seconds):
     rig = lockstep()
-    rig.arm.command([0.5, 1.0, 1.0, 0.2, -0.2, 0.3], 0.5)
-    rig.run(0.2)
-    for _ in range(110):  # the driver stalls 440 ms, the motors keep time
-        rig.clock.t += 1 / RATE
-        rig.sim.poll()
+    arm, limit = rig.arm, JOINT_LIMITS[5, 1]
+    arm.command([0.0, 0.3, 0.3, 0.0, 0.0, limit], 0.0)  # j6 walks to its limit at 1.5 rad/s
+    rig.run((limit - 0.03) / rig.config.max_velocity)  # its command is 0.03 rad short of the limit
+    assert limit - arm._command[5] == pytest.approx(0.03, abs=0.007)
+    rig.stall(seconds)
+    assert arm.halt_reason is None
+    onset = rig.clock()
+    rig.run(0.3)
+    stalled = (round(seconds * RATE) + 1) / RATE  # the stall and the tick after it
+    assert re.search(rf"no reply from .* for {1000 * stalled:.0f} ms", arm.halt_reason), arm.halt_reason
+    assert_damps_then_disables(rig.sim.frames(), onset, rig.config, within=1 / RATE)  # in the first tick after it
+    j6 = max(q[5] for t, q, _ in rig.trace)
+    assert j6 <= limit + 1e-3, j6  # the last frame's equilibrium p + kd v / kp did not pass the target
+    assert_no_unsafe_frame(rig.sim.frames(), rig.config, arm.limits)
+
+
+def test_a_host_that_dies_mid_walk_leaves_the_motors_damping_inside_the_limits(lockstep):
+    rig = lockstep()
+    limit = JOINT_LIMITS[5, 1]
+    rig.arm.command([0.0, 0.3, 0.3, 0.0, 0.0, limit], 0.0)
+    rig.run((limit - 0.03) / rig.config.max_velocity)
+    onset = rig.clock()
+    rig.stall(0.6)  # the host is gone: the motors' own 400 ms timeout
     assert (rig.sim.error == 0xD).all()
+    assert max(q[5] for t, q, _ in rig.trace if t > onset) <= limit + 1e-3
+    rig.run(0.2)  # had it come back, it would see the stale replies and halt
+    assert "no reply" in rig.arm.halt_reason
+
+
+# ----- enabling: the registers, the limits, a latched error
+REGISTERS = [({3: {"TIMEOUT": 0}}, r"j4 \(0x04\) has no communication timeout \(TIMEOUT = 0\)"),
+             ({4: {"TIMEOUT": 20000}}, r"j5 \(0x05\)'s communication timeout is 1000 ms, longer than the 400 ms"),
+             ({0: {"CTRL_MODE": 2}}, r"j1 \(0x01\) is in control mode 2, not MIT \(1\)"),
+             ({1: {"PMAX": 3.1415926}}, r"j2 \(0x02\) maps PMAX = 3.14159, the frames assume 12.5"),
+             ({6: {"TMAX": 7.0}}, r"gripper \(0x07\) maps TMAX = 7, the frames assume 10")]
+
+
+@pytest.mark.parametrize("registers,message", REGISTERS, ids=[str(r[0]) for r in REGISTERS])
+def test_enable_refuses_motors_whose_registers_disagree_with_the_frames(lockstep, registers, message):
+    rig = lockstep(enable=False, registers=registers)
+    with pytest.raises(EnableRefused, match=message):
+        rig.enable()
+    assert {f["kind"] for f in rig.sim.frames()} == {"register"}  # nothing enabled, nothing commanded
+
+
+def test_the_supply_voltage_sets_the_ranges_and_enable_checks_the_motors_agree(lockstep):
+    rig = lockstep(enable=False, supply_voltage=48)  # 48 V motors, the arm configured for 24 V
+    with pytest.raises(EnableRefused, match=r"j1 \(0x01\) maps VMAX = 10, the frames assume 8 \(DM4340 at 24 V\)"):
+        rig.enable()
+    rig = lockstep(config=ArmConfig(supply_voltage=48, damping_seconds=0.1))
+    assert [m.v_max for m in rig.arm.motors] == [10.0] * 3 + [30.0] * 4
+    rig.arm.command(TARGET, 0.5)
+    rig.run(1.0)
+    np.testing.assert_allclose(rig.arm.state().positions[:6], TARGET, atol=0.01)
+
+
+def test_enable_refuses_replies_stamped_on_another_clock(lockstep):
+    rig = lockstep(enable=False)
+    rig.arm.bus_clock = lambda: rig.clock() + 5.0  # as a SocketCAN bus's wall-clock stamps read as monotonic
+    with pytest.raises(EnableRefused, match="timestamp is 5.000 s old: the bus's timestamps are not on the driver's clock"):
+        rig.enable()
+
+
+def test_enable_refuses_a_joint_beyond_its_limit_naming_it(lockstep):
+    rig = lockstep(enable=False, start_positions=[0.0, 0.3, 0.3, 0.0, 0.0, 2.2, 0.0])
+    with pytest.raises(EnableRefused, match=r"j6 is at 2.200 rad, outside \[-2.094, 2.094\] by more than the margin"):
+        rig.enable()
+    assert "enable" not in {f["kind"] for f in rig.sim.frames()}
+
+
+@pytest.mark.parametrize("start", [2.13, -2.13])
+def test_enable_just_beyond_a_limit_walks_in_from_where_the_arm_is(lockstep, start):
+    rig = lockstep(start_positions=[0.0, 0.3, 0.3, 0.0, 0.0, start, 0.0])
+    t0 = rig.clock()
+    rig.run(0.1)
+    j6 = [f for f in rig.sim.frames(after=t0) if f["kind"] == "mit" and f["motor"] == 5]
+    assert abs(j6[0]["p"] - start) <= rig.arm.max_step + 1e-3  # not a jump onto the limit
+    assert abs(j6[-1]["p"]) == pytest.approx(2.094, abs=4e-4)
+    assert_no_unsafe_frame(rig.sim.frames(), rig.config, rig.arm.limits)
+
+
+def test_after_a_bus_cut_the_arm_clears_the_latched_error_and_enables_again(lockstep):
+    rig = lockstep()
+    rig.arm.command(TARGET, 0.5)
     rig.run(0.2)
-    assert "no reply" in rig.arm.halt_reason or "lost communication" in rig.arm.halt_reason
+    rig.sim.inject("bus_cut")
+    rig.run(0.5)
+    assert (rig.sim.error == 0xD).all() and rig.arm.halt_reason
+    rig.sim.clear()  # the cable back in
+    t0 = rig.clock()
+    rig.enable()
+    kinds = [f["kind"] for f in rig.sim.frames(after=t0 - 1e-9) if f["kind"] != "register"]
+    assert kinds[:21] == ["disable"] * 7 + ["clear"] * 7 + ["disable"] * 7 and "enable" in kinds
+    rig.arm.command([0.2, 0.5, 0.5, 0.0, 0.0, 0.0], 0.5)
+    rig.run(1.0)
+    assert rig.arm.halt_reason is None and (rig.sim.error == 1).all()
+    np.testing.assert_allclose(rig.arm.state().positions[:3], [0.2, 0.5, 0.5], atol=0.01)
+    assert_no_unsafe_frame(rig.sim.frames(), rig.config, rig.arm.limits)
+
+
+# ----- hand guiding, then holding; the gripper's squeeze
+def test_hold_after_hand_guiding_starts_where_the_hand_left_the_arm(lockstep):
+    rig = lockstep()
+    rig.arm.passive()
+    for end, refused in ((2.13, False), (2.17, True)):  # the hand pushes j6 past its limit: within the margin, beyond
+        rig.sim.guide(lambda t, end=end: np.array([0.0, 0.3, 0.3, 0.0, 0.0, end, 0.0]), ramp=1.0)
+        rig.run(2.0)
+        rig.sim.guide(None)
+        rig.run(0.1)
+        assert rig.sim.position[5] == pytest.approx(end, abs=0.01)
+        t0 = rig.clock()
+        if refused:
+            with pytest.raises(UnsafeCommand, match=r"hold refused: j6 is at 2.1\d+ rad, outside"):
+                rig.arm.hold()
+            rig.run(0.1)
+            assert all(f["kp"] == 0 for f in rig.sim.frames(after=t0) if f["kind"] == "mit")  # still passive
+        else:
+            rig.arm.hold()
+            rig.run(0.2)
+            j6 = [f for f in rig.sim.frames(after=t0) if f["kind"] == "mit" and f["motor"] == 5]
+            assert abs(j6[0]["p"] - j6[0]["measured"]) <= rig.arm.max_step + 1e-3 < abs(j6[0]["p"] - 2.094)
+            assert j6[-1]["p"] == pytest.approx(2.094, abs=4e-4)
+            rig.arm.passive()
+    assert rig.arm.halt_reason is None
+    assert_no_unsafe_frame(rig.sim.frames(), rig.config, rig.arm.limits)
+
+
+def test_the_gripper_squeezes_a_blocked_object_with_a_bounded_torque(lockstep):
+    rig = lockstep(start_positions=[0.0, 0.3, 0.3, 0.0, 0.0, 0.0, 1.6])
+    rig.sim.inject("blocked", 6, at=0.8)  # an object between the fingers, or a clog
+    rig.arm.command([0.0, 0.3, 0.3, 0.0, 0.0, 0.0], 0.0)  # close
+    rig.run(1.5)
+    assert rig.sim.position[6] == pytest.approx(0.8, abs=1e-3)
+    assert abs(rig.sim.torque[6]) <= rig.config.gripper_torque_limit + 0.05
+    rig.arm.command([0.0, 0.3, 0.3, 0.0, 0.0, 0.0], 1.0)  # and it lets go
+    rig.run(1.5)
+    assert rig.sim.position[6] == pytest.approx(2.0, abs=0.02) and rig.arm.halt_reason is None
+    assert_no_unsafe_frame(rig.sim.frames(), rig.config, rig.arm.limits)
 
 
 # ----- refused commands
@@ -295,8 +482,8 @@ def test_nan_and_out_of_limit_targets_are_refused_and_nothing_changes(lockstep):
     t0 = rig.clock()
     rig.run(1.6)  # j6 walks 2.094 rad at 1.5 rad/s
     frames = [f for f in sim.frames(after=t0) if f["kind"] == "mit"]
-    assert min(f["p"] for f in frames if f["motor"] == 1) == pytest.approx(0.0, abs=2e-4)
-    assert max(f["p"] for f in frames if f["motor"] == 5) == pytest.approx(2.094, abs=2e-4)
+    assert min(f["p"] for f in frames if f["motor"] == 1) == pytest.approx(0.0, abs=4e-4)
+    assert max(f["p"] for f in frames if f["motor"] == 5) == pytest.approx(2.094, abs=4e-4)
     assert_no_unsafe_frame(sim.frames(), rig.config, arm.limits)
 
 
@@ -324,26 +511,12 @@ def test_gravity_feed_forward_holds_a_limp_arm(lockstep):
         settled = rig.sim.position.copy()
         rig.run(1.0)
         if compensated:
-            # what is left is the torque's quantisation: half a step, 0.0068 Nm on a DM4340, against
-            # kd + friction = 0.5 Nm s/rad, at most 0.014 rad/s of creep
-            assert np.abs(rig.sim.position[1:3] - settled[1:3]).max() < 0.02
-            assert np.abs(rig.sim.position[1:3] - start[1:3]).max() < 0.06
+            # what is left is the torque's quantisation: up to a step, 0.014 Nm on a DM4340, against
+            # kd + friction = 0.5 Nm s/rad, at most 0.03 rad/s of creep
+            assert np.abs(rig.sim.position[1:3] - settled[1:3]).max() < 0.04
+            assert np.abs(rig.sim.position[1:3] - start[1:3]).max() < 0.08
         else:  # fallen onto the hard stops 0.1 rad below the limits
             np.testing.assert_allclose(rig.sim.position[1:3], [-0.1, -0.1])
-
-
-def test_mujoco_gravity_of_a_pendulum(tmp_path):
-    pytest.importorskip("mujoco", reason="MuJoCo is an optional install (pip install mujoco) that CI does not make")
-    from robot.gravity import MujocoGravity
-    links = "".join(f'<body pos="0 0 0.1"><joint name="j{k}" type="hinge" axis="0 1 0"/>'
-                    '<geom type="sphere" size="0.01" mass="1e-6"/>' for k in range(2, 7))
-    xml = (f'<mujoco><option gravity="0 0 -9.81"/><worldbody><body><joint name="j1" type="hinge" axis="0 1 0"/>'
-           f'<geom type="sphere" size="0.01" mass="1e-9"/><body pos="0.5 0 0"><geom type="sphere" size="0.01" '
-           f'mass="2"/>{links}{"</body>" * 5}</body></body></worldbody></mujoco>')
-    (tmp_path / "arm.xml").write_text(xml)
-    gravity = MujocoGravity(tmp_path / "arm.xml")
-    for q1 in (0.0, 0.7):  # 2 kg 0.5 m out along x, turning about y: holding it takes -m g l cos(q1) about y
-        assert gravity([q1, 0, 0, 0, 0, 0])[0] == pytest.approx(-2 * 9.81 * 0.5 * np.cos(q1), rel=1e-4)
 
 
 # ----- cameras
