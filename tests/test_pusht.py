@@ -245,13 +245,25 @@ def test_train_then_eval_on_pusht(tmp_path, demos):
     assert (tmp_path / "eval.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "eval.gif").read_bytes()[:3] == b"GIF"
 
 
-def test_pusht_table_benchmark_runs_end_to_end(tmp_path, demos):
+def test_pusht_table_and_budget_benchmarks_run_end_to_end(tmp_path, demos):
     out = run("-m", "benchmarks.pusht_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--data", str(demos),
               "--epochs", "1", "--episodes", "2", "--jobs", "1", "--", *TINY, "--max-steps", "2").stdout
     assert "Table II" in out and "RFM " in out and "(67.9)" in out and "(84.7)" in out and "Expert" in out
     table = json.loads((tmp_path / "table" / "table.json").read_text())
     assert set(table["table"]) == {"rfmp"} and len(table["table"]["rfmp"]) == 4
     assert table["expert"] > 90 and table["steps"] == {"rfmp": 2}
+    # the budget curve: the table's run at its budget is reused (not evaluated again), another budget is trained
+    kept = (tmp_path / "table" / "rfmp-seed0" / "eval.json").stat().st_mtime_ns
+    out = run("-m", "benchmarks.pusht_budget", "--out", str(tmp_path / "budget"), "--table", str(tmp_path / "table"),
+              "--methods", "rfmp", "--epochs", "1", "2", "--data", str(demos), "--episodes", "2", "--jobs", "1", "--",
+              *TINY, "--max-steps", "2").stdout
+    assert "RFM" in out and "67.9" in out  # the paper's RFM row beside
+    assert (tmp_path / "table" / "rfmp-seed0" / "eval.json").stat().st_mtime_ns == kept
+    assert [p.name for p in (tmp_path / "budget").iterdir() if p.is_dir()] == ["rfmp-e2-seed0"]
+    budget = json.loads((tmp_path / "budget" / "budget.json").read_text())
+    assert [r["epochs"] for r in budget["results"]["rfmp"]] == [1, 2]
+    assert all(len(r["coverage"]) == 4 for r in budget["results"]["rfmp"])
+    assert (tmp_path / "budget" / "budget.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_image_training_data_are_the_frames_of_the_recorded_states(demos):
