@@ -8,7 +8,7 @@ the registers that the driver's frames and promises rely on are read over the bu
     PMAX, VMAX, TMAX   the ranges the frames are mapped over, equal to robot/damiao.py's MOTORS at the configured
                supply voltage (a 24 V DM4340 maps V over +-8 rad/s, a 48 V one over +-10)
 
-Exports: CHECKED, TIMEOUT_UNIT, read_registers, register_problems, answer_problems.
+Exports: CHECKED, TIMEOUT_UNIT, read_registers, register_problems, wait_for, answer_problems.
 """
 import time
 
@@ -79,3 +79,15 @@ def answer_problems(stamps, errors, now, labels, enabled, max_age):
         problems.append(f"{labels[off[0]]}'s reply timestamp is {now - stamps[off[0]]:.3f} s old: the bus's "
                         "timestamps are not on the driver's clock (give YAM its bus_clock)")
     return problems
+
+
+def wait_for(bus, receive, between, done, timeout):
+    """Hand every frame to receive(message) until done() or `timeout` seconds; `between`, if given, is called
+    while waiting (a lock-step simulation's poll)."""
+    deadline = time.monotonic() + timeout
+    while not done() and time.monotonic() < deadline:
+        if between is not None:
+            between()
+        message = bus.recv(timeout=0.01)
+        if message is not None:
+            receive(message)

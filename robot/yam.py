@@ -92,7 +92,6 @@ class YAM:
         self.max_step = c.max_velocity / c.rate_hz
         self._lock = threading.Lock()
         self._thread = None
-        self.sent = 0  # frames sent
         n = len(MOTOR_IDS)
         self._position, self._velocity, self._torque = np.zeros(n), np.zeros(n), np.zeros(n)
         self._temperature, self._error, self._stamp = np.zeros((n, 2)), np.zeros(n, int), np.full(n, -np.inf)
@@ -116,7 +115,8 @@ class YAM:
         if self._phase in ("running", "damping") or self._thread is not None and self._thread.is_alive():
             raise RuntimeError("the arm is already enabled")
         self._reset()
-        self._drain()
+        while self._bus.recv(timeout=0) is not None:  # what came before is no answer to what follows
+            pass
         c = self.config
         values = startup.read_registers(self._bus, MOTOR_IDS, between=between, timeout=c.enable_timeout)
         problems = startup.register_problems(values, self.motors, MOTOR_IDS, LABELS, c.motor_timeout)
@@ -301,10 +301,8 @@ class YAM:
         self._send(i, damiao.encode_mit(self.motors[i], p, v, kp, kd, tau))
 
     def _gravity_torque(self, position):
-        c = self.config
-        tau = np.zeros(7)
-        tau[:6] = np.clip(self.gravity(position[:6]), -np.array(c.gravity_torque_limit), c.gravity_torque_limit)
-        return tau
+        limit = np.array(self.config.gravity_torque_limit)
+        return np.append(np.clip(self.gravity(position[:6]), -limit, limit), 0.0)  # (7,), none for the gripper
 
     # ----- replies
     def _read(self, halt_on_problems):
@@ -349,19 +347,13 @@ class YAM:
 
     # ----- enabling
     def _ask(self, code, between):
-        """Send a special frame to every motor and wait (enable_timeout) for each to answer, or to answer as
-        enabled for ENABLE."""
+        """Send a special frame to every motor and wait for each to answer (for ENABLE: as enabled)."""
         self._stamp[:] = -np.inf
         for i in range(7):
             self._send(i, damiao.special(code))
-        deadline = time.monotonic() + self.config.enable_timeout
-        while time.monotonic() < deadline and not (np.isfinite(self._stamp).all() and (
-                code != damiao.ENABLE or (self._error == 1).all())):
-            if between is not None:
-                between()
-            message = self._bus.recv(timeout=0.01)
-            if message is not None:
-                self._receive(message, checks=False)
+        startup.wait_for(self._bus, lambda message: self._receive(message, checks=False), between,
+                         lambda: np.isfinite(self._stamp).all() and (code != damiao.ENABLE or (self._error == 1).all()),
+                         self.config.enable_timeout)
 
     def _enable_problems(self, enabled=False):
         c = self.config
@@ -399,11 +391,6 @@ class YAM:
     def _send(self, i, data):
         import can
         self._bus.send(can.Message(arbitration_id=MOTOR_IDS[i], data=data, is_extended_id=False))
-        self.sent += 1
-
-    def _drain(self):
-        while self._bus.recv(timeout=0) is not None:
-            pass
 
     def _gripper_position(self, opening):
         return self.config.gripper_closed + opening * (self.config.gripper_open - self.config.gripper_closed)

@@ -259,6 +259,17 @@ def test_every_fault_halts_within_50_ms_with_no_unsafe_frame(lockstep, kind, mot
         arm.command(TARGET, 0.5)
 
 
+def test_an_implausible_reply_halts_under_hand_guiding_too(lockstep):
+    rig = lockstep()
+    rig.arm.passive()
+    rig.sim.guide(lambda t: np.array([0.0, 0.3, 0.3, 0.0, 0.6, 0.0, 0.0]), ramp=0.5)  # a hand moves j5 quickly
+    rig.run(1.0)
+    assert rig.arm.halt_reason is None and rig.sim.position[4] == pytest.approx(0.6, abs=0.01)
+    onset = rig.sim.inject("jump", 4, offset=0.15)  # under the hand's 10 rad/s * 4 ms + 0.05 rad, over V_MAX's
+    rig.run(0.2)
+    assert "implausible reply from j5 (0x05)" in rig.arm.halt_reason and rig.arm.halted_at - onset <= 0.010
+
+
 def test_bus_cut_halts_the_driver_and_the_motors_damp_themselves(lockstep):
     rig = lockstep()
     rig.arm.command(TARGET, 0.5)
