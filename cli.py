@@ -40,22 +40,24 @@ def _optional(kind):
     return None
 
 
-def _add_fields(parser, cls):
+def _add_fields(parser, cls, suppress=False):
     docs, hints = field_docs(cls), typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         kind, default = hints[f.name], f.default if f.default is not dataclasses.MISSING else f.default_factory()
         kind = _optional(kind) or kind
         if dataclasses.is_dataclass(kind):
-            _add_fields(parser.add_argument_group(f.name), kind)
+            _add_fields(parser.add_argument_group(f.name), kind, suppress)
             continue
+        if suppress:  # a flag left out leaves no attribute: given() reads which flags were typed
+            default = argparse.SUPPRESS
         flag, doc = "--" + f.name.replace("_", "-"), docs.get(f.name, "")
         if kind is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=doc)
         elif typing.get_origin(kind) is tuple:
             parser.add_argument(flag, type=typing.get_args(kind)[0], nargs="+", default=default,
                                 metavar=f.name.upper(), help=f"{doc} (default: {' '.join(map(str, default))})")
-        elif default is None:
-            parser.add_argument(flag, type=kind, default=None, metavar=f.name.upper(), help=doc)
+        elif default is None or default is argparse.SUPPRESS:
+            parser.add_argument(flag, type=kind, default=default, metavar=f.name.upper(), help=doc)
         else:
             parser.add_argument(flag, type=kind, default=default, metavar=f.name.upper(),
                                 help=f"{doc} (default: {default})")
@@ -81,6 +83,13 @@ def parse(cls, argv=None, description=None):
     return _build(cls, vars(parser.parse_args(argv)))
 
 
+def given(cls, argv=None):
+    """The names of the fields (nested ones by their own name) whose flags argv sets."""
+    parser = argparse.ArgumentParser(add_help=False)
+    _add_fields(parser, cls, suppress=True)
+    return set(vars(parser.parse_known_args(argv)[0]))
+
+
 def from_dict(cls, data):
     """Rebuild a (nested) dataclass from dataclasses.asdict output, e.g. the config in a checkpoint."""
     hints = typing.get_type_hints(cls)
@@ -97,8 +106,12 @@ def from_dict(cls, data):
 
 
 def run(main):
-    """Call main(); a ValueError or FileNotFoundError (bad input) ends the program with one clear line."""
+    """Call main(); a ValueError or FileNotFoundError (bad input) ends the program with one clear line, and
+    Ctrl-C with one line and status 130, not a traceback."""
     try:
         main()
     except (ValueError, FileNotFoundError) as error:
         sys.exit(f"error: {error}")
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)

@@ -4,11 +4,13 @@ Rebuilds the policy from the checkpoint alone (the newest runs/*/ckpt.pt by defa
 its task (envs/) with each NFE budget and the task options it was trained with, prints the scores in the
 layout of the paper's table for the task, writes them as JSON and saves the task's picture of the rollouts,
 where it has one (for LASA the paper's Fig. 1; for Push-T frames of the first episode at each NFE, and a
-GIF of it at the last NFE beside the picture).
+GIF of it at the last NFE beside the picture). eval.json keeps an earlier call's scores of other NFEs when
+it scored the same checkpoint step with the same settings, so `--nfe 1` then `--nfe 10` leave both.
 """
 import dataclasses
 import json
 import pathlib
+import sys
 import time
 
 import numpy as np
@@ -17,7 +19,9 @@ from tqdm import tqdm
 
 import cli
 import envs
+from atomic import write_atomically
 from policy import PAPER_NAMES, load_checkpoint, policy_from_checkpoint
+from train import set_threads
 
 
 @dataclasses.dataclass
@@ -37,7 +41,7 @@ class Args:
     raw: bool = False
     """evaluate the raw weights instead of their exponential moving average"""
     threads: int | None = None
-    """torch CPU threads (default: torch's)"""
+    """torch CPU threads (default: as train.py's, 1 while other work keeps the cores busy, else torch's)"""
     episodes: int | None = None
     """evaluation episodes of the closed-loop tasks (default: the protocol's, 50)"""
     horizon: int | None = None
@@ -53,18 +57,51 @@ def newest_checkpoint(task=""):
     return found[-1]
 
 
+def checkpoint_path(args):
+    """--ckpt (a file, or a run folder holding ckpt.pt), or the newest checkpoint."""
+    if not args.ckpt:
+        return newest_checkpoint(args.task or "")
+    path = pathlib.Path(args.ckpt)
+    if path.is_dir():
+        if not (path / "ckpt.pt").is_file():
+            raise FileNotFoundError(f"--ckpt {path} is a folder without a ckpt.pt")
+        return path / "ckpt.pt"
+    return path
+
+
+def merged(json_path, record):
+    """The scores to write: an earlier file's NFEs are kept where it scored the same checkpoint step with the same
+    evaluation settings (this call's NFEs replace their own); otherwise this call's alone."""
+    if not json_path.exists():
+        return record
+    try:
+        earlier = json.loads(json_path.read_text())
+    except ValueError:
+        return record
+    same = ("checkpoint", "step", "ema", "seed", "episodes", "horizon")
+    if any(earlier.get(k) != record[k] for k in same):
+        print(f"{json_path}: its scores of another checkpoint step or other settings are replaced", file=sys.stderr)
+        return record
+    mine = {r["nfe"] for r in record["results"]}
+    results = [r for r in earlier["results"] if r["nfe"] not in mine] + record["results"]
+    return {**record, "results": sorted(results, key=lambda r: r["nfe"])}
+
+
 def main(argv=None):
     args = cli.parse(Args, argv, description=__doc__)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    ckpt_path = pathlib.Path(args.ckpt) if args.ckpt else newest_checkpoint(args.task or "")
+    if min(args.nfe) < 1:
+        raise ValueError(f"--nfe must be at least 1 (network evaluations per chunk), got {min(args.nfe)}")
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads must be at least 1, got {args.threads}")
+    ckpt_path = checkpoint_path(args)
     checkpoint = load_checkpoint(ckpt_path)
     config = checkpoint["config"]
     if args.task and config["task"] != args.task:
         raise ValueError(f"{ckpt_path} is a {config['task']} checkpoint, not {args.task}")
-    policy = policy_from_checkpoint(checkpoint, ema=not args.raw)
     task = envs.load(config["task"])
     options = task.options(config["data"], config["obs"], config["holdout"], args.episodes, args.horizon)
+    set_threads(args.threads)
+    policy = policy_from_checkpoint(checkpoint, ema=not args.raw)
     results = []
     for nfe in tqdm(args.nfe, desc="rollouts per NFE", leave=False):
         generator = torch.Generator().manual_seed(args.seed)
@@ -77,8 +114,10 @@ def main(argv=None):
 
     json_path = pathlib.Path(args.json) if args.json else ckpt_path.with_name("eval.json")
     plain = [{k: v for k, v in r.items() if not isinstance(v, np.ndarray)} for r in results]  # no rollouts
-    json_path.write_text(json.dumps({"checkpoint": str(ckpt_path), "step": checkpoint["step"], "config": config,
-                                     "ema": not args.raw, "results": plain}, indent=2))
+    record = merged(json_path, {"checkpoint": str(ckpt_path), "step": checkpoint["step"], "config": config,
+                                "ema": not args.raw, "seed": args.seed, "episodes": args.episodes,
+                                "horizon": args.horizon, "results": plain})
+    write_atomically(json_path, lambda f: f.write(json.dumps(record, indent=2).encode()))
     figure_path = None
     if task.save_figure is not None:
         figure_path = pathlib.Path(args.figure) if args.figure else ckpt_path.with_name("eval.png")

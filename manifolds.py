@@ -338,6 +338,9 @@ def sphere_means(manifold, points):
             if isinstance(f, Sphere)]
 
 
+SPHERE_PRIORS = ("wrapped", "uni", "hemi")  # make_prior's kinds of spherical prior
+
+
 def make_prior(manifold, points=None, sphere="wrapped", scale=1.0, means=None):
     """The prior rho_0 of Sec. III-C on one action manifold A (a factor or a Product of factors).
 
@@ -346,7 +349,7 @@ def make_prior(manifold, points=None, sphere="wrapped", scale=1.0, means=None):
     the sphere) or "hemi" (uniform on the closed hemisphere of that mean). `points` (..., D) are the
     demonstrated actions, or `means` gives those Frechet means (as `sphere_means` returns them). The
     prior of a chunk draws its Tp actions independently: sample((B, Tp))."""
-    if sphere not in ("wrapped", "uni", "hemi"):
+    if sphere not in SPHERE_PRIORS:
         raise ValueError(f"sphere prior must be 'wrapped', 'uni' or 'hemi', got {sphere!r}")
     if means is None:
         if points is None and sphere != "uni":

@@ -121,10 +121,18 @@ def load_checkpoint(path):
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not head:
+        raise ValueError(f"{path} is not a readable checkpoint: the file is empty")
+    if head != b"PK\x03\x04":  # torch.save writes a zip archive
+        raise ValueError(f"{path} is not a readable checkpoint: not a torch file (it starts with {head!r}; a "
+                         "checkpoint is the zip archive that torch.save writes)")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:
-        raise ValueError(f"{path} is not a readable checkpoint (truncated or not a torch file): {error}") from None
+        reason = str(error).strip() or type(error).__name__
+        raise ValueError(f"{path} is not a readable checkpoint (truncated or damaged): {reason}") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
         raise ValueError(f"{path} is not an RMFP checkpoint (expected format {FORMAT!r})")
     if "config" in checkpoint:

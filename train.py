@@ -15,6 +15,8 @@ import dataclasses
 import math
 import os
 import pathlib
+import shlex
+import signal
 import sys
 import time
 
@@ -23,7 +25,7 @@ from tqdm import tqdm
 
 import cli
 import envs
-from manifolds import Power, make_prior, sphere_means
+from manifolds import SPHERE_PRIORS, Power, make_prior, sphere_means
 from policy import METHODS, Normalizer, as_observation, build_net, load_checkpoint, make_method, save_checkpoint, select
 
 
@@ -86,7 +88,8 @@ class Args:
     checkpoint_every: int = 500
     """steps between checkpoints"""
     threads: int | None = None
-    """torch CPU threads (default: torch's)"""
+    """torch CPU threads (default: 1 while other work keeps the machine's cores busy, else torch's; see
+    set_threads)"""
     max_steps: int | None = None
     """stop after this many steps of the schedule (default: run every epoch); for tests and timing"""
     device: str = "cpu"
@@ -95,10 +98,12 @@ class Args:
 
 
 RESUMABLE = ("resume", "max_steps", "threads", "checkpoint_every", "device")  # options that may change on --resume
+FIRST_CHECKPOINT = 50  # steps: a short or interrupted first run still leaves a checkpoint
 
 
 def resolve(args):
-    """(args with every task default filled in, the task, its options); bad options fail here, before any work."""
+    """(args with every task default filled in, the task, its options); bad options fail here, before any data is
+    loaded or any file written."""
     task = envs.load(args.task)
     options = task.options(args.data, args.obs, args.holdout)
     if args.method not in METHODS:
@@ -107,7 +112,53 @@ def resolve(args):
         args, data=options.data, obs=options.obs, epochs=task.epochs if args.epochs is None else args.epochs,
         lambda_semi=task.lambda_semi if args.lambda_semi is None else args.lambda_semi,
         prior=task.prior if args.prior is None else args.prior)
+    if args.prior not in SPHERE_PRIORS:
+        raise ValueError(f"--prior must be one of {', '.join(SPHERE_PRIORS)}, got {args.prior!r}")
+    at_least_one = {"epochs": args.epochs, "batch_size": args.batch_size, "checkpoint_every": args.checkpoint_every,
+                    "max_steps": args.max_steps, "threads": args.threads}
+    for name, value in at_least_one.items():
+        if value is not None and value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
     return args, task, options
+
+
+def resumed(args, given, folder):
+    """--resume: every option not given again takes the checkpoint's value; a given one that differs from it is
+    refused by name (except those of RESUMABLE)."""
+    path = folder / "ckpt.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint in {folder}/ (start the run without --resume)")
+    flat = lambda d: {**{k: v for k, v in d.items() if k != "net"}, **d["net"]}  # noqa: E731
+    # an option newer than the checkpoint counts as the task's default
+    stored = {**flat(dataclasses.asdict(resolve(Args(task=args.task))[0])), **flat(load_checkpoint(path)["config"])}
+    now = flat(dataclasses.asdict(args))
+    changed = [k for k in sorted(given) if k not in RESUMABLE and now[k] != stored[k]]
+    if changed:
+        raise ValueError(f"{path} was written with other values of {', '.join(changed)}; resume with the same "
+                         "options, or leave them out to keep the run's")
+    values = {k: now[k] if k in given or k == "resume" else stored[k] for k in now}
+    nets = {f.name for f in dataclasses.fields(NetArgs)}
+    values = {**{k: v for k, v in values.items() if k not in nets}, "net": {k: values[k] for k in nets}}
+    return resolve(cli.from_dict(Args, values))
+
+
+class StopRequest:
+    """SIGINT (Ctrl-C) or SIGTERM asks the training loop to stop after its current step, with a checkpoint;
+    a second one stops it at once."""
+
+    def __enter__(self):
+        self.name = None
+        self.previous = {s: signal.signal(s, self.handle) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def handle(self, signum, frame):
+        if self.name is not None:
+            raise KeyboardInterrupt
+        self.name = signal.Signals(signum).name
+
+    def __exit__(self, *exc):
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
 
 
 def run_folder(args, task, options):
@@ -141,6 +192,17 @@ class Objective(torch.nn.Module):
         return self.method.loss(self.net, a0, a1, self.net.encode(obs), draws)
 
 
+def set_threads(requested, processes=1):
+    """torch's CPU threads: `requested`, or by default torch's (one per core) when the machine is idle and one
+    when other work keeps its cores busy (load average above half a core), or under torchrun. Several threads
+    compete with that work and slow every step (measured on 2 cores: see the README)."""
+    if requested is None:
+        busy = os.getloadavg()[0] > 0.5 if hasattr(os, "getloadavg") else True
+        requested = 1 if busy or processes > 1 else torch.get_num_threads()
+    torch.set_num_threads(requested)
+    return requested
+
+
 def start_processes(device):
     """(rank, world size, device): (0, 1, device) for `python train.py`; under torchrun the process group
     (gloo on CPU, nccl on GPU) is started and each process takes its GPU."""
@@ -156,10 +218,15 @@ def start_processes(device):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
     args, task, options = resolve(cli.parse(Args, argv, description=__doc__))
+    folder = run_folder(args, task, options)
+    if args.resume:
+        args, task, options = resumed(args, cli.given(Args, argv), folder)
+    else:
+        task.check_data(options)
     rank, world, device = start_processes(args.device)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    set_threads(args.threads, world)
     torch.manual_seed(args.seed)  # the same on every process: each one draws the whole batch's randomness
     obs, chunks = task.training_data(options)  # (N, To, o) or {"state": (N, To, o), camera: (N, To, H, W, 3)}, (N, Tp, D)
     obs, chunks = as_observation(obs), torch.as_tensor(chunks, dtype=torch.float32)
@@ -189,16 +256,9 @@ def main(argv=None):
     optimizer = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(args.warmup_steps, total_steps))
 
-    folder = run_folder(args, task, options)
     path, step = folder / "ckpt.pt", 0
-    if args.resume and path.exists():
+    if args.resume:
         state = load_checkpoint(path)
-        # an option newer than the checkpoint counts as unchanged while it keeps the task's default
-        defaults = dataclasses.asdict(resolve(Args(task=args.task))[0])
-        changed = [k for k, v in dataclasses.asdict(args).items()
-                   if k not in RESUMABLE and state["config"].get(k, defaults[k]) != v]
-        if changed:
-            raise ValueError(f"{path} was written with other values of {', '.join(changed)}; resume with the same options")
         if state.get("world_size", 1) != world:
             raise ValueError(f"{path} was written by {state.get('world_size', 1)} processes; resume with as many")
         net.load_state_dict(state["model"])
@@ -223,36 +283,56 @@ def main(argv=None):
         print(f"{world} processes x batch {batch_size} = effective batch {global_batch}", file=sys.stderr)
     bar = tqdm(total=last, initial=step, desc=f"{args.method} {task.run_name(options)}", unit="step", dynamic_ncols=True,
                disable=rank != 0)
-    start = time.time()
+    start, stopped = time.time(), None
     net.train()
     mine = slice(rank, None, world)  # this process's share of a global batch, as torch's DistributedSampler splits
-    while step < last:
-        epoch, offset = divmod(step, steps_per_epoch)
-        # the order of an epoch depends on (seed, epoch) only, so a resumed run sees the same batches
-        order = torch.randperm(n_windows, generator=torch.Generator().manual_seed(args.seed * 1_000_003 + epoch))
-        for index in order[offset * global_batch:steps_per_epoch * global_batch].split(global_batch):
-            a0 = method.initial_point(prior, (global_batch, horizon))[mine].to(device)
-            draws = {k: v[mine].to(device) for k, v in method.draw((global_batch, horizon, action_dim)).items()}
-            local = index[mine].to(device)
-            loss, parts = objective(select(obs, local), a0, chunks[local], draws)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            scheduler.step()
-            update_ema(ema, net, step, args.ema_decay)
-            step += 1
-            bar.update()
-            bar.set_postfix({k: f"{v.item():.4f}" for k, v in parts.items()}, refresh=False)
-            if rank == 0 and (step % args.checkpoint_every == 0 or step == last):
-                checkpoint()
-            if step == last:
-                break
+    with StopRequest() as request:
+        while step < last and stopped is None:
+            epoch, offset = divmod(step, steps_per_epoch)
+            # the order of an epoch depends on (seed, epoch) only, so a resumed run sees the same batches
+            order = torch.randperm(n_windows, generator=torch.Generator().manual_seed(args.seed * 1_000_003 + epoch))
+            for index in order[offset * global_batch:steps_per_epoch * global_batch].split(global_batch):
+                a0 = method.initial_point(prior, (global_batch, horizon))[mine].to(device)
+                draws = {k: v[mine].to(device) for k, v in method.draw((global_batch, horizon, action_dim)).items()}
+                local = index[mine].to(device)
+                loss, parts = objective(select(obs, local), a0, chunks[local], draws)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                scheduler.step()
+                update_ema(ema, net, step, args.ema_decay)
+                step += 1
+                bar.set_postfix({k: f"{v.item():.4f}" for k, v in parts.items()}, refresh=False)
+                if step < last:
+                    bar.update()
+                else:  # close() draws the last line: once, not twice
+                    bar.n = step
+                stopped = agreed_stop(request.name, world, device)
+                if rank == 0 and (step % args.checkpoint_every == 0 or step in (FIRST_CHECKPOINT, last) or stopped):
+                    checkpoint()
+                if step == last or stopped:
+                    break
     bar.close()
     if world > 1:
         torch.distributed.destroy_process_group()
+    if rank == 0 and stopped:
+        again = shlex.join(["python", "train.py", *[a for a in argv if a != "--resume"], "--resume"])
+        print(f"stopped by {stopped} at step {step} of {last}; checkpoint {path}\nresume with: {again}",
+              file=sys.stderr)
+    if stopped:
+        raise SystemExit(130)
     if rank == 0:
         print(f"{step} steps in {time.time() - start:.0f} s; checkpoint {path}")
     return path
+
+
+def agreed_stop(name, world, device):
+    """The signal's name once any process got one (all processes stop at the same step), else None."""
+    if world == 1:
+        return name
+    flag = torch.tensor([0.0 if name is None else 1.0], device=device)
+    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+    return (name or "a signal to another process") if flag.item() else None
 
 
 if __name__ == "__main__":

@@ -64,6 +64,8 @@ class Task:
     """(policy, options) -> scores: closed-loop (or, for the arm, open-loop) scores of a policy"""
     table: Callable
     """(method name, [{"nfe": n, **scores}, ...]) -> the paper's table rows as text"""
+    data_choices: tuple[str, ...] | None = None
+    """the names --data accepts where it names a data set (LASA's shapes); None where it is a file or folder"""
     lambda_semi: float = 1.0
     """the weight of L_semi in Eq. (12) (Sec. III-C: 5 on spherical LASA, 1 elsewhere)"""
     prior: str = "hemi"
@@ -79,7 +81,9 @@ class Task:
 
     def options(self, data=None, obs=None, holdout=0, episodes=None, horizon=None):
         """Options with each None replaced by the task's default, checked against what the task accepts."""
-        obs = self.obs_kinds[0] if obs is None else obs
+        obs, data = self.obs_kinds[0] if obs is None else obs, self.data if data is None else data
+        if self.data_choices is not None and data not in self.data_choices:
+            raise ValueError(f"--data must be one of {', '.join(self.data_choices)} on {self.name}, got {data!r}")
         if obs not in self.obs_kinds:
             raise ValueError(f"--obs must be one of {', '.join(self.obs_kinds)} on {self.name}, got {obs!r}")
         if holdout and not self.holdout:
@@ -87,7 +91,13 @@ class Task:
         if holdout < 0 or (episodes is not None and episodes < 1) or (horizon is not None and horizon < 1):
             raise ValueError(f"--holdout must be >= 0, --episodes and --horizon >= 1; got {holdout}, {episodes}, "
                              f"{horizon}")
-        return Options(self.data if data is None else data, obs, holdout, episodes, horizon)
+        return Options(data, obs, holdout, episodes, horizon)
+
+    def check_data(self, options):
+        """A clear error, before any work, for demonstrations that are not there (and will not be recorded)."""
+        recorded = self.expert and options.data == self.data
+        if self.data_choices is None and not recorded and not pathlib.Path(options.data).exists():
+            raise FileNotFoundError(f"--data {options.data}: no such file or folder")
 
     def training_data(self, options):
         """Every training window, (obs, chunks); the default demonstrations are recorded first if missing."""

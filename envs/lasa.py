@@ -150,27 +150,37 @@ def score(paths, demos):
 
 
 def draw(ax, demos, paths=None, title=None):
-    """The paper's Fig. 1 on a matplotlib 3-D axis: the sphere, demonstrations in black, generated paths
-    coloured by time, the north pole as a red star."""
-    from matplotlib import cm
-    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+    """The paper's Fig. 1 on a matplotlib axis: the upper hemisphere seen from above its pole (orthographic, x to
+    the right and y up as in LASA; rings every 30 degrees of latitude), the demonstrations in black, generated
+    paths coloured by rollout step, the north pole, where the shape's mean point lands, as a red star.
+    Returns the paths' LineCollections (for a colour bar)."""
+    from matplotlib.collections import LineCollection
 
-    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 48), np.linspace(0, np.pi / 2, 16))
-    ax.plot_surface(np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v), color="0.92", alpha=0.35, linewidth=0)
-    ax.plot_wireframe(np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v), color="0.75", linewidth=0.3)
-    for d in demos:
-        ax.plot(*d.T, color="black", linewidth=0.8)
+    angle = np.linspace(0, 2 * np.pi, 181)
+    for latitude in (0, 30, 60):  # degrees
+        r = np.cos(np.radians(latitude))
+        ax.plot(r * np.cos(angle), r * np.sin(angle), color="0.8", linewidth=0.6 if latitude else 1.0, zorder=0)
+    for i, d in enumerate(demos):
+        ax.plot(d[:, 0], d[:, 1], color="black", linewidth=0.8, label="demonstrations" if i == 0 else None)
+    lines = []
     for p in paths if paths is not None else ():
-        segments = np.stack([p[:-1], p[1:]], 1)
-        ax.add_collection(Line3DCollection(segments, colors=cm.viridis(np.linspace(0, 1, len(segments))), linewidth=1.6))
-    ax.scatter([0], [0], [1], marker="*", color="red", s=80, depthshade=False)
-    ax.set_proj_type("ortho")
-    ax.view_init(elev=90, azim=-90)  # looking down on the north pole, x to the right and y up as in LASA
-    ax.set_box_aspect((1, 1, 0.5))
-    ax.set_xlim(-1, 1), ax.set_ylim(-1, 1), ax.set_zlim(0, 1)
+        segments = np.stack([p[:-1, :2], p[1:, :2]], 1)
+        lines.append(ax.add_collection(LineCollection(segments, cmap="viridis", linewidth=1.6)))
+        lines[-1].set_array(np.arange(len(segments)))
+    ax.scatter([0], [0], marker="*", color="red", s=80, zorder=3, label="north pole (the shape's mean)")
+    if paths is not None:
+        ax.plot([], [], color=matplotlib_viridis_middle(), linewidth=1.6, label="generated (colour: step)")
+    ax.set_aspect("equal")
+    ax.set_xlim(-1.02, 1.02), ax.set_ylim(-1.02, 1.02)
     ax.set_axis_off()
     if title:
         ax.set_title(title, fontsize=9)
+    return lines
+
+
+def matplotlib_viridis_middle():
+    from matplotlib import colormaps
+    return colormaps["viridis"](0.5)
 
 
 def table(name, results):
@@ -179,20 +189,25 @@ def table(name, results):
 
 
 def save_figure(results, path, title):
-    """The paper's Fig. 1, one sphere per NFE, at path."""
+    """The paper's Fig. 1, one hemisphere per NFE, a shared colour bar for the rollout step and one legend, at
+    path."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig = plt.figure(figsize=(3.2 * len(results), 3.4))
-    for i, r in enumerate(results):
-        ax = fig.add_subplot(1, len(results), i + 1, projection="3d")
-        draw(ax, r["demos"], r["paths"], f"{title}, NFE {r['nfe']}: DTW {r['dtw']:.3f}, Jerk {r['jerk']:.1f}")
-    fig.tight_layout()
+    fig, axes = plt.subplots(1, len(results), figsize=(3.1 * len(results) + 0.9, 3.6), squeeze=False,
+                             layout="constrained")
+    for ax, r in zip(axes[0], results):
+        lines = draw(ax, r["demos"], r["paths"], f"{title}, NFE {r['nfe']}: DTW {r['dtw']:.3f}, Jerk {r['jerk']:.1f}")
+    bar = fig.colorbar(lines[0], ax=axes[0].tolist(), shrink=0.8, pad=0.02)
+    bar.set_label(f"rollout step (of {len(results[0]['paths'][0])}, {Ta} per chunk)", fontsize=8)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
 TASKS = {"lasa": envs.Task(
     "lasa", ACTION_MANIFOLD, To, Tp, Ta, EPOCHS, data=DEFAULT_SHAPE, obs_kinds=("state",), windows=training_data,
-    evaluate=evaluate, table=table, lambda_semi=LAMBDA_SEMI, data_in_run_name=True, save_figure=save_figure)}
+    evaluate=evaluate, table=table, data_choices=SHAPES + (MULTIMODAL,), lambda_semi=LAMBDA_SEMI,
+    data_in_run_name=True, save_figure=save_figure)}

@@ -1,6 +1,8 @@
 """train.py and eval.py as their users run them, on a tiny budget; checkpoints, resume and bad files."""
 import json
 import os
+import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -144,3 +146,93 @@ def test_diffusion_methods_train_and_evaluate_by_name(tmp_path, method):
     state = policy.load_checkpoint(ckpt)
     chunk = policy.policy_from_checkpoint(state)(np.zeros((3, 2, 3)) + [0.0, 0.0, 1.0], nfe=2)
     assert np.abs(np.linalg.norm(chunk, axis=-1) - 1).max() < 1e-5  # on S^2 (DP's by projection)
+
+
+@pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
+def test_a_signal_checkpoints_the_current_step_and_the_printed_resume_equals_the_uninterrupted_run(tmp_path, name):
+    args = [*LASA, "--method", "rmfp-v", "--epochs", "3", "--checkpoint-every", "5"]
+    whole, stopped = tmp_path / "whole", tmp_path / "stopped"
+    run("train.py", *args, "--out", str(whole))
+    process = subprocess.Popen([sys.executable, "train.py", *args, "--out", str(stopped)], cwd=ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (stopped / "ckpt.pt").exists() and time.time() < deadline:
+        time.sleep(0.01)
+    process.send_signal(getattr(signal, name))
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 130 and "Traceback" not in err, err
+    step = policy.load_checkpoint(stopped / "ckpt.pt")["step"]
+    total = policy.load_checkpoint(whole / "ckpt.pt")["step"]
+    assert 5 <= step < total and f"stopped by {name} at step {step} of {total}; checkpoint" in err
+    resume = shlex.split(err.split("resume with: ")[1].splitlines()[0])
+    assert resume[:2] == ["python", "train.py"] and resume[-1] == "--resume"
+    run(*resume[1:])
+    resumed, uninterrupted = final_weights(stopped), final_weights(whole)
+    assert all(torch.equal(resumed[k], uninterrupted[k]) for k in uninterrupted)
+
+
+def test_resume_keeps_the_options_the_run_started_with_and_needs_a_checkpoint(tmp_path):
+    train.main([*LASA, "--method", "rfmp", "--epochs", "2", "--lr", "0.01", "--checkpoint-every", "3",
+                "--max-steps", "4", "--out", str(tmp_path)])
+    train.main(["--task", "lasa", "--data", "CShape", "--method", "rfmp", "--max-steps", "6", "--out", str(tmp_path),
+                "--resume", "--threads", "1"])
+    config = policy.load_checkpoint(tmp_path / "ckpt.pt")["config"]
+    assert config["lr"] == 0.01 and config["epochs"] == 2 and config["checkpoint_every"] == 3
+    assert config["net"]["down_dims"] == (8, 16) and config["max_steps"] == 6
+    with pytest.raises(FileNotFoundError, match=f"--resume: no checkpoint in {tmp_path / 'none'}"):
+        train.main([*LASA, "--out", str(tmp_path / "none"), "--resume"])
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--epochs", "0"], "--epochs must be at least 1, got 0"),
+    (["--epochs", "-1"], "--epochs must be at least 1, got -1"),
+    (["--method", "rmfp"], "unknown --method 'rmfp'"),
+    (["--data", "Wshape"], "--data must be one of Angle"),
+    (["--prior", "gauss"], "--prior must be one of wrapped, uni, hemi"),
+    (["--task", "pusht", "--data", "missing.zarr"], "--data missing.zarr: no such file or folder"),
+    (["--batch-size", "0"], "--batch-size must be at least 1"),
+])
+def test_a_bad_option_fails_before_any_file_is_written(tmp_path, options, message):
+    with pytest.raises((ValueError, FileNotFoundError), match=message):
+        train.main([*LASA, *options, "--out", str(tmp_path / "run")])
+    assert not (tmp_path / "run").exists()
+
+
+def test_eval_keeps_the_scores_of_other_nfes_and_names_bad_input(tmp_path):
+    import eval as evaluate
+
+    train.main([*LASA, "--method", "rmfp-x1", "--max-steps", "2", "--out", str(tmp_path)])
+    evaluate.main(["--ckpt", str(tmp_path), "--nfe", "1", "--threads", "1"])  # a run folder: its ckpt.pt
+    evaluate.main(["--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "2", "1", "--threads", "1"])
+    first = json.loads((tmp_path / "eval.json").read_text())["results"]
+    evaluate.main(["--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "5", "--threads", "1"])
+    results = json.loads((tmp_path / "eval.json").read_text())["results"]
+    assert [r["nfe"] for r in results] == [1, 2, 5] and results[:2] == first
+    evaluate.main(["--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "5", "--seed", "3", "--threads", "1"])
+    assert [r["nfe"] for r in json.loads((tmp_path / "eval.json").read_text())["results"]] == [5]  # other draws
+    for nfe in ("0", "-1"):
+        with pytest.raises(ValueError, match=f"--nfe must be at least 1 .*got {nfe}"):
+            evaluate.main(["--ckpt", str(tmp_path), "--nfe", nfe])
+    (tmp_path / "empty.pt").write_bytes(b"")
+    (tmp_path / "text.pt").write_text("step: 3\n")
+    with pytest.raises(ValueError, match="empty.pt is not a readable checkpoint: the file is empty"):
+        policy.load_checkpoint(tmp_path / "empty.pt")
+    with pytest.raises(ValueError, match=r"text.pt is not a readable checkpoint: not a torch file \(it starts with"):
+        policy.load_checkpoint(tmp_path / "text.pt")
+    (tmp_path / "folder").mkdir()
+    with pytest.raises(FileNotFoundError, match="is a folder without a ckpt.pt"):
+        evaluate.main(["--ckpt", str(tmp_path / "folder")])
+
+
+def test_flags_given_on_the_command_line_and_help_without_empty_defaults():
+    assert cli.given(train.Args, ["--task", "pusht", "--lr", "0.1", "--down-dims", "8", "--no-resume"]) == \
+        {"task", "lr", "down_dims", "resume"}
+    assert cli.given(train.Args, []) == set()
+    for script in ("train.py", "eval.py"):
+        assert "(default: )" not in run(script, "--help").stdout
+
+
+def test_the_last_progress_line_is_printed_once(tmp_path):
+    err = run("train.py", *LASA, "--max-steps", "3", "--out", str(tmp_path)).stderr
+    final = {segment.strip() for segment in re.split(r"[\r\n]", err) if "3/3 [" in segment}
+    assert len(final) == 1, final
