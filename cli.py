@@ -106,11 +106,11 @@ def from_dict(cls, data):
 
 
 def run(main):
-    """Call main(); a ValueError or FileNotFoundError (bad input) ends the program with one clear line, and
-    Ctrl-C with one line and status 130, not a traceback."""
+    """Call main(); a ValueError, FileNotFoundError or ModuleNotFoundError (bad input, a missing extra) ends the
+    program with one clear line, and Ctrl-C with one line and status 130, not a traceback."""
     try:
         main()
-    except (ValueError, FileNotFoundError) as error:
+    except (ValueError, FileNotFoundError, ModuleNotFoundError) as error:
         sys.exit(f"error: {error}")
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

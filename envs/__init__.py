@@ -23,6 +23,7 @@ import numpy as np
 MODULES = {"lasa": "lasa", "pusht": "pusht", "kitchen": "kitchen", "yam": "yam", "toolhang": "robomimic",
            "transport": "robomimic"}  # task name -> module of envs/
 TASK_NAMES = tuple(MODULES)
+EXTRAS = {"pusht": "pusht", "kitchen": "kitchen", "toolhang": "robomimic", "transport": "robomimic"}  # pip extras
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +114,14 @@ def load(name):
     """The Task of a --task name."""
     if name not in MODULES:
         raise ValueError(f"unknown task {name!r}; choose one of {', '.join(TASK_NAMES)}")
-    return importlib.import_module(f"envs.{MODULES[name]}").TASKS[name]
+    try:
+        module = importlib.import_module(f"envs.{MODULES[name]}")
+    except ModuleNotFoundError as missing:
+        if name not in EXTRAS or (missing.name or "").split(".")[0] in ("envs", "manifolds"):
+            raise
+        raise ModuleNotFoundError(f"--task {name} needs its simulator: pip install -e \".[{EXTRAS[name]}]\" "
+                                  f"({missing})", name=missing.name) from missing
+    return module.TASKS[name]
 
 
 def windows(obs, actions, episode_ends, obs_horizon, horizon):

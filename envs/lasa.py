@@ -19,7 +19,7 @@ The task's data (--data) is the shape's name, WShape by default.
 
 Exports: TASKS (the "lasa" Task), SHAPES, MULTIMODAL, BENCHMARK, horizons To/Tp/Ta, ACTION_MANIFOLD, EPOCHS,
 load_demos, project, unproject, windows, training_data, rollout, evaluate, dtw, jerk, score, table, draw,
-save_figure.
+figure, save_figure.
 """
 import contextlib
 import io
@@ -189,8 +189,16 @@ def table(name, results):
 
 
 def save_figure(results, path, title):
-    """The paper's Fig. 1, one hemisphere per NFE, a shared colour bar for the rollout step and one legend, at
-    path."""
+    """The paper's Fig. 1 (`figure`) at path."""
+    import matplotlib.pyplot as plt
+
+    fig = figure(results, title)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def figure(results, title):
+    """The paper's Fig. 1: one hemisphere per NFE, a shared colour bar for the rollout step and one legend."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -203,8 +211,7 @@ def save_figure(results, path, title):
     bar.set_label(f"rollout step (of {len(results[0]['paths'][0])}, {Ta} per chunk)", fontsize=8)
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return fig
 
 
 TASKS = {"lasa": envs.Task(

@@ -101,3 +101,16 @@ def test_no_file_edits_sys_path():
     files = [p for p in ROOT.rglob("*.py") if ".venv" not in p.parts and "build" not in p.parts]
     edits = [str(p.relative_to(ROOT)) for p in files if "sys.path" in p.read_text() and p != pathlib.Path(__file__)]
     assert not edits, f"run scripts as python -m package.module instead: {edits}"
+
+
+def test_a_task_whose_simulator_is_missing_names_its_extra(monkeypatch):
+    real = envs.importlib.import_module
+
+    def without_pymunk(name):
+        if name == "envs.pusht":
+            raise ModuleNotFoundError("No module named 'pymunk'", name="pymunk")
+        return real(name)
+    monkeypatch.setattr(envs.importlib, "import_module", without_pymunk)
+    with pytest.raises(ModuleNotFoundError, match=r'--task pusht needs its simulator: pip install -e "\.\[pusht\]"'):
+        envs.load("pusht")
+    assert envs.load("lasa").name == "lasa"

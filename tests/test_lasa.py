@@ -86,3 +86,16 @@ def test_rollout_with_the_demonstrations_as_policy_reproduces_them():
     assert paths.shape == (7, 200, 3) and len(calls) == 25  # 199 new points, 8 per chunk
     np.testing.assert_array_equal(paths, demos)
     assert lasa.evaluate(oracle, envs.load("lasa").options(data="GShape"))["dtw"] == 0.0
+
+
+def test_the_picture_explains_itself():
+    demos = lasa.load_demos("GShape")
+    results = [{"nfe": n, "demos": demos, "paths": demos, "dtw": 0.0, "jerk": 1.0} for n in (1, 10)]
+    fig = lasa.figure(results, "RMF-x1")
+    bars = [ax for ax in fig.axes if ax.get_ylabel().startswith("rollout step (of 200, 8 per chunk)")]
+    assert len(fig.axes) == 3 and len(bars) == 1  # two hemispheres, one colour bar for both
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["demonstrations", "north pole (the shape's mean)",
+                                                         "generated (colour: step)"]
+    assert [ax.get_title() for ax in fig.axes[:2]] == ["RMF-x1, NFE 1: DTW 0.000, Jerk 1.0",
+                                                       "RMF-x1, NFE 10: DTW 0.000, Jerk 1.0"]
