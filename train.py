@@ -283,7 +283,7 @@ def main(argv=None):
         print(f"{world} processes x batch {batch_size} = effective batch {global_batch}", file=sys.stderr)
     bar = tqdm(total=last, initial=step, desc=f"{args.method} {task.run_name(options)}", unit="step", dynamic_ncols=True,
                disable=rank != 0)
-    start, stopped = time.time(), None
+    start, stopped, first = time.time(), None, step
     net.train()
     mine = slice(rank, None, world)  # this process's share of a global batch, as torch's DistributedSampler splits
     with StopRequest() as request:
@@ -322,7 +322,8 @@ def main(argv=None):
     if stopped:
         raise SystemExit(130)
     if rank == 0:
-        print(f"{step} steps in {time.time() - start:.0f} s; checkpoint {path}")
+        done = f"steps {first + 1} to {step}" if first else f"{step} steps"
+        print(f"{done} in {time.time() - start:.0f} s; checkpoint {path}")
     return path
 
 
