@@ -203,14 +203,15 @@ def figure(results, title):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(results), figsize=(3.1 * len(results) + 0.9, 3.6), squeeze=False,
-                             layout="constrained")
+    fig, axes = plt.subplots(1, len(results), figsize=(3.1 * len(results) + 0.9, 3.6 if len(results) > 1 else 3.9),
+                             squeeze=False, layout="constrained")
     for ax, r in zip(axes[0], results):
         lines = draw(ax, r["demos"], r["paths"], f"{title}, NFE {r['nfe']}: DTW {r['dtw']:.3f}, Jerk {r['jerk']:.1f}")
     bar = fig.colorbar(lines[0], ax=axes[0].tolist(), shrink=0.8, pad=0.02)
     bar.set_label(f"rollout step (of {len(results[0]['paths'][0])}, {Ta} per chunk)", fontsize=8)
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
+    fig.legend(handles, labels, loc="outside lower center", ncol=3 if len(results) > 1 else 2, fontsize=8,
+               frameon=False)
     return fig
 
 
