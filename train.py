@@ -192,13 +192,16 @@ class Objective(torch.nn.Module):
         return self.method.loss(self.net, a0, a1, self.net.encode(obs), draws)
 
 
+TORCH_THREADS = torch.get_num_threads()  # torch's default, one per core
+
+
 def set_threads(requested, processes=1):
     """torch's CPU threads: `requested`, or by default torch's (one per core) when the machine is idle and one
     when other work keeps its cores busy (load average above half a core), or under torchrun. Several threads
     compete with that work and slow every step (measured on 2 cores: see the README)."""
     if requested is None:
         busy = os.getloadavg()[0] > 0.5 if hasattr(os, "getloadavg") else True
-        requested = 1 if busy or processes > 1 else torch.get_num_threads()
+        requested = 1 if busy or processes > 1 else TORCH_THREADS
     torch.set_num_threads(requested)
     return requested
 

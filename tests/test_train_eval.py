@@ -236,3 +236,25 @@ def test_the_last_progress_line_is_printed_once(tmp_path):
     err = run("train.py", *LASA, "--max-steps", "3", "--out", str(tmp_path)).stderr
     final = {segment.strip() for segment in re.split(r"[\r\n]", err) if "3/3 [" in segment}
     assert len(final) == 1, final
+
+
+def test_threads_default_to_one_on_a_busy_machine_and_to_torchs_on_an_idle_one(monkeypatch):
+    default = train.TORCH_THREADS
+    try:
+        monkeypatch.setattr(os, "getloadavg", lambda: (1.7, 1.0, 1.0))
+        assert train.set_threads(None) == 1
+        monkeypatch.setattr(os, "getloadavg", lambda: (0.1, 0.1, 0.1))
+        assert train.set_threads(None) == default and train.set_threads(None, processes=2) == 1
+        assert train.set_threads(3) == 3
+    finally:
+        torch.set_num_threads(default)
+
+
+def test_lasa_trains_and_evaluates_without_any_other_tasks_simulator(tmp_path):
+    blocked = ["pymunk", "shapely", "gymnasium", "zarr", "mujoco", "robosuite", "h5py", "can", "PIL.ImageDraw"]
+    code = (f"import sys\nfor name in {blocked!r}:\n    sys.modules[name] = None\n"
+            "import train, eval\n"
+            f"train.main({[*LASA, '--max-steps', '2', '--out', str(tmp_path)]!r})\n"
+            f"eval.main(['--ckpt', {str(tmp_path)!r}, '--nfe', '1', '--threads', '1'])\n")
+    result = run("-c", code)
+    assert "RMF-x1" in result.stdout and (tmp_path / "eval.png").exists()
