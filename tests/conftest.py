@@ -5,6 +5,12 @@ import pathlib
 import subprocess
 import sys
 
+import torch
+
+# One torch thread in the test process: a test's numbers and its speed then depend neither on the machine's cores
+# nor on other work beside it (torch's threads wait on each other on a busy machine, tens of times slower).
+torch.set_num_threads(1)
+
 ROOT = pathlib.Path(__file__).parent.parent
 TINY = ["--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--warmup-steps", "2", "--threads", "1"]
 """train.py options for a network small enough for a test's few steps, on one torch thread"""
