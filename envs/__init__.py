@@ -21,9 +21,10 @@ from typing import Callable
 import numpy as np
 
 MODULES = {"lasa": "lasa", "pusht": "pusht", "kitchen": "kitchen", "yam": "yam", "toolhang": "robomimic",
-           "transport": "robomimic"}  # task name -> module of envs/
+           "transport": "robomimic", "lerobot": "lerobot"}  # task name -> module of envs/
 TASK_NAMES = tuple(MODULES)
-EXTRAS = {"pusht": "pusht", "kitchen": "kitchen", "toolhang": "robomimic", "transport": "robomimic"}  # pip extras
+EXTRAS = {"pusht": "pusht", "kitchen": "kitchen", "toolhang": "robomimic", "transport": "robomimic",
+          "lerobot": "lerobot"}  # pip extras
 
 
 @dataclasses.dataclass(frozen=True)
