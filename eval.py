@@ -1,6 +1,6 @@
 """Evaluate a trained policy: python eval.py [--ckpt PATH | --task TASK] --nfe 1 [2 5 10] [--json PATH] [--figure PATH].
 
-Rebuilds the policy from the checkpoint alone (the newest runs/*/ckpt.pt by default), rolls it out on
+Rebuilds the policy from the checkpoint alone (the newest runs/*/ckpt by default), rolls it out on
 its task (envs/) with each NFE budget and the task options it was trained with, prints the scores in the
 layout of the paper's table for the task, writes them as JSON and saves the task's picture of the rollouts,
 where it has one (for LASA the paper's Fig. 1; for Push-T frames of the first episode at each NFE, and a
@@ -20,16 +20,18 @@ from tqdm import tqdm
 import cli
 import envs
 from atomic import write_atomically
-from policy import PAPER_NAMES, load_checkpoint, policy_from_checkpoint
+from checkpoint import find_checkpoint, load_checkpoint
+from policy import PAPER_NAMES, policy_from_checkpoint
 from train import set_threads
 
 
 @dataclasses.dataclass
 class Args:
     ckpt: str | None = None
-    """checkpoint file (default: the newest runs/*/ckpt.pt, of --task's runs if given)"""
+    """checkpoint: a ckpt folder, a run folder or a former ckpt.pt (default: the newest runs/*/ckpt, of --task's
+    runs if given)"""
     task: str | None = None
-    """without --ckpt: take the newest checkpoint of this task's runs (runs/<task>-*/ckpt.pt)"""
+    """without --ckpt: take the newest checkpoint of this task's runs (runs/<task>-*/ckpt)"""
     nfe: tuple[int, ...] = (1,)
     """NFE budgets to evaluate"""
     json: str | None = None
@@ -49,8 +51,9 @@ class Args:
 
 
 def newest_checkpoint(task=""):
-    pattern = f"{task}-*/ckpt.pt" if task else "*/ckpt.pt"
+    pattern = f"{task}-*/ckpt" if task else "*/ckpt"
     found = sorted(pathlib.Path("runs").glob(pattern), key=lambda p: p.stat().st_mtime)
+    found = found or sorted(pathlib.Path("runs").glob(pattern + ".pt"), key=lambda p: p.stat().st_mtime)
     if not found:
         raise FileNotFoundError(f"no checkpoint runs/{pattern}; train one with python train.py "
                                 f"--task {task or 'TASK'}, or pass --ckpt")
@@ -58,15 +61,8 @@ def newest_checkpoint(task=""):
 
 
 def checkpoint_path(args):
-    """--ckpt (a file, or a run folder holding ckpt.pt), or the newest checkpoint."""
-    if not args.ckpt:
-        return newest_checkpoint(args.task or "")
-    path = pathlib.Path(args.ckpt)
-    if path.is_dir():
-        if not (path / "ckpt.pt").is_file():
-            raise FileNotFoundError(f"--ckpt {path} is a folder without a ckpt.pt")
-        return path / "ckpt.pt"
-    return path
+    """--ckpt (a checkpoint, or a run folder holding one), or the newest checkpoint."""
+    return find_checkpoint(args.ckpt) if args.ckpt else newest_checkpoint(args.task or "")
 
 
 def merged(json_path, record):
@@ -94,7 +90,7 @@ def main(argv=None):
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"--threads must be at least 1, got {args.threads}")
     ckpt_path = checkpoint_path(args)
-    checkpoint = load_checkpoint(ckpt_path)
+    checkpoint = load_checkpoint(ckpt_path, training=args.raw)
     config = checkpoint["config"]
     if args.task and config["task"] != args.task:
         raise ValueError(f"{ckpt_path} is a {config['task']} checkpoint, not {args.task}")

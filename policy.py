@@ -7,28 +7,22 @@
     With cameras, o is a dict: {"state": (B, To, obs_dim), camera: (B, To, H, W, 3) uint8 frames, ...};
     only the state is normalised, the encoder (nets.VisionEncoder) scales the frames.
 
-A checkpoint is one torch file of plain tensors, numbers and strings (loadable with weights_only=True):
-the whole training config, model and EMA weights, optimizer and schedule state, step, RNG state, the
-normaliser statistics, the action manifold (as its repr), the prior (kind, scale, spherical means) and
-the network's constructor arguments; `policy_from_checkpoint` rebuilds the policy from it alone.
-It is written atomically: to a temporary file in the same folder, then renamed over the old one.
+The checkpoint on disk (config.json and model.safetensors, written atomically) is checkpoint.py's;
+`policy_from_checkpoint` and `Policy.from_pretrained` rebuild the policy from it alone.
 
-Exports: METHODS, PAPER_NAMES, make_method, as_observation, select, Normalizer, Policy, save_checkpoint,
-load_checkpoint, policy_from_checkpoint.
+Exports: METHODS, PAPER_NAMES, make_method, as_observation, select, Normalizer, Policy, build_net,
+policy_from_checkpoint, and checkpoint.py's save_checkpoint and load_checkpoint.
 """
-import pathlib
-
 import numpy as np
 import torch
 
 import rdp
 import rfmp
 import rmfp
-from atomic import write_atomically
+from checkpoint import load_checkpoint, save_checkpoint  # noqa: F401 (exported)
 from manifolds import Power, make_prior, manifold_from_repr
 from nets import PolicyNet, StateEncoder, VisionEncoder
 
-FORMAT = "rmfp-checkpoint-v1"
 
 METHODS = {  # name -> constructor(chunk manifold, lambda_anchor, lambda_semi, spherical centres)
     "rfmp": lambda M, lambda_anchor, lambda_semi, centers: rfmp.RFMP(M),
@@ -104,61 +98,16 @@ class Policy:
         chunk = self.method.sample(self.net, a0, cond, nfe)
         return chunk.double().numpy() if as_numpy else chunk
 
+    @classmethod
+    def from_pretrained(cls, path, ema=True):
+        """The policy of a checkpoint folder (or run folder) from its config.json and model.safetensors alone."""
+        return policy_from_checkpoint(load_checkpoint(path, training=not ema), ema=ema)
+
     def compile(self, **options):
         """Put the network under torch.compile, for deployment: the first calls pay the compilation (tens of
         seconds on CPU), later ones run faster; benchmarks/latency.py --compile measures by how much."""
         self.net = torch.compile(self.net, **options)
         return self
-
-
-def save_checkpoint(path, checkpoint):
-    """torch.save to a temporary file beside `path`, flushed to disk, then renamed onto `path`."""
-    write_atomically(path, lambda f: torch.save({"format": FORMAT, **checkpoint}, f))
-
-
-def load_checkpoint(path):
-    """The checkpoint dict at `path`, or a clear error for a missing, truncated or foreign file."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    with open(path, "rb") as f:
-        head = f.read(4)
-    if not head:
-        raise ValueError(f"{path} is not a readable checkpoint: the file is empty")
-    if head != b"PK\x03\x04":  # torch.save writes a zip archive
-        raise ValueError(f"{path} is not a readable checkpoint: not a torch file (it starts with {head!r}; a "
-                         "checkpoint is the zip archive that torch.save writes)")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:
-        reason = str(error).strip() or type(error).__name__
-        raise ValueError(f"{path} is not a readable checkpoint (truncated or damaged): {reason}") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
-        raise ValueError(f"{path} is not an RMFP checkpoint (expected format {FORMAT!r})")
-    if "config" in checkpoint:
-        checkpoint["config"] = upgrade_config(checkpoint["config"])
-    return checkpoint
-
-
-# train.py's task options before they became --data, --obs and --holdout: task -> (data, obs, holdout) keys
-_FORMER_OPTIONS = {"lasa": ("shape", None, None), "pusht": ("pusht_data", "pusht_obs", None),
-                   "kitchen": ("kitchen_data", None, None), "yam": ("yam_data", "yam_obs", "yam_holdout"),
-                   "toolhang": ("robomimic_data", "robomimic_obs", None),
-                   "transport": ("robomimic_data", "robomimic_obs", None)}
-_FORMER_KEYS = {"shape", "pusht_data", "pusht_obs", "kitchen_data", "yam_data", "yam_obs", "yam_holdout",
-                "robomimic_data", "robomimic_obs"}
-
-
-def upgrade_config(config):
-    """A config written before the task options became generic, in today's keys; today's pass unchanged."""
-    if "data" in config:
-        return config
-    data, obs, holdout = _FORMER_OPTIONS[config["task"]]
-    new = {k: v for k, v in config.items() if k not in _FORMER_KEYS}
-    new["data"] = config.get(data) or f"data/{config['task']}_expert.hdf5"  # robomimic's empty default
-    new["obs"] = config[obs] if obs else "state"
-    new["holdout"] = config[holdout] if holdout else 0
-    return new
 
 
 def build_net(spec):

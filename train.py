@@ -2,8 +2,9 @@
 every option. The task (envs/) owns its defaults: an option left out takes the task's value.
 
 AdamW with a linear warm-up then cosine decay (Sec. III-C); an exponential moving average (EMA) of the
-weights, which is what eval.py evaluates. The checkpoint (policy.py) is written atomically every
---checkpoint-every steps and at the end; --resume continues from it and reproduces the run exactly.
+weights, which is what eval.py evaluates. The checkpoint (checkpoint.py: <run>/ckpt/ with config.json,
+model.safetensors and optimizer.pt) is written atomically every --checkpoint-every steps and at the end;
+--resume continues from it and reproduces the run exactly.
 
 Data parallel: torchrun --nproc_per_node N train.py ... runs N processes under DDP (gloo on CPU, nccl
 with --device cuda), each with --batch-size chunks of every effective batch of N x batch-size. Every
@@ -26,7 +27,8 @@ from tqdm import tqdm
 import cli
 import envs
 from manifolds import SPHERE_PRIORS, Power, make_prior, sphere_means
-from policy import METHODS, Normalizer, as_observation, build_net, load_checkpoint, make_method, save_checkpoint, select
+from checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
+from policy import METHODS, Normalizer, as_observation, build_net, make_method, select
 
 
 @dataclasses.dataclass
@@ -125,9 +127,10 @@ def resolve(args):
 def resumed(args, given, folder):
     """--resume: every option not given again takes the checkpoint's value; a given one that differs from it is
     refused by name (except those of RESUMABLE)."""
-    path = folder / "ckpt.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"--resume: no checkpoint in {folder}/ (start the run without --resume)")
+    try:
+        path = find_checkpoint(folder)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"--resume: no checkpoint in {folder}/ (start the run without --resume)") from None
     flat = lambda d: {**{k: v for k, v in d.items() if k != "net"}, **d["net"]}  # noqa: E731
     # an option newer than the checkpoint counts as the task's default
     stored = {**flat(dataclasses.asdict(resolve(Args(task=args.task))[0])), **flat(load_checkpoint(path)["config"])}
@@ -259,9 +262,9 @@ def main(argv=None):
     optimizer = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(args.warmup_steps, total_steps))
 
-    path, step = folder / "ckpt.pt", 0
+    path, step = folder / "ckpt", 0
     if args.resume:
-        state = load_checkpoint(path)
+        state = load_checkpoint(folder, training=True)
         if state.get("world_size", 1) != world:
             raise ValueError(f"{path} was written by {state.get('world_size', 1)} processes; resume with as many")
         net.load_state_dict(state["model"])
@@ -270,7 +273,7 @@ def main(argv=None):
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["rng"])
         step = state["step"]
-    elif path.exists() and rank == 0:
+    elif (path.exists() or (folder / "ckpt.pt").exists()) and rank == 0:
         print(f"overwriting the run in {folder} (pass --resume to continue it)", file=sys.stderr)
 
     def checkpoint():

@@ -18,7 +18,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 def train_and_eval(folder, train_options, eval_options, epochs):
     """`python train.py *train_options --epochs E --threads 1 --out folder`, then `python eval.py --ckpt
-    folder/ckpt.pt *eval_options --threads 1`; returns the eval JSON and {"train_s", "eval_s", "eval_options"}
+    folder *eval_options --threads 1`; returns the eval JSON and {"train_s", "eval_s", "eval_options"}
     (those of the earlier run for a kept one, or {} if it has none)."""
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -32,8 +32,8 @@ def train_and_eval(folder, train_options, eval_options, epochs):
     if not trained:
         train_cmd = [sys.executable, "train.py", *map(str, train_options), "--epochs", str(epochs), "--threads", "1",
                      "--out", str(folder)]
-        commands.append(("train_s", train_cmd + (["--resume"] if (folder / "ckpt.pt").exists() else [])))
-    commands.append(("eval_s", [sys.executable, "eval.py", "--ckpt", str(folder / "ckpt.pt"), *eval_options,
+        commands.append(("train_s", train_cmd + (["--resume"] if (folder / "ckpt").exists() else [])))
+    commands.append(("eval_s", [sys.executable, "eval.py", "--ckpt", str(folder), *eval_options,
                                 "--threads", "1"]))
     times = {"train_s": record["train_s"]} if trained and "train_s" in record else {}
     with open(folder / "log.txt", "a") as log:

@@ -19,7 +19,7 @@ def train(*args, processes=1):
 
 
 def weights(folder):
-    return policy.load_checkpoint(folder / "ckpt.pt")["model"]
+    return policy.load_checkpoint(folder / "ckpt", training=True)["model"]
 
 
 def test_two_processes_equal_one_at_the_doubled_batch(tmp_path):
@@ -41,4 +41,4 @@ def test_resume_under_torchrun_continues_the_same_run(tmp_path):
     train(*common, "--max-steps", "8", "--out", str(tmp_path / "parts"), "--resume", processes=2)
     whole, parts = weights(tmp_path / "whole"), weights(tmp_path / "parts")
     assert all(torch.equal(whole[k], parts[k]) for k in whole)
-    assert policy.load_checkpoint(tmp_path / "parts" / "ckpt.pt")["world_size"] == 2
+    assert policy.load_checkpoint(tmp_path / "parts" / "ckpt")["world_size"] == 2

@@ -8,9 +8,9 @@ import pathlib
 import h5py
 import numpy as np
 import pytest
-import torch
 
 import envs
+import policy
 from envs import kitchen
 from envs.kitchen_control import REST, PoseController, quat_conjugate, quat_multiply, rotvec
 from envs.kitchen_expert import about_axis, expert_episode, generate
@@ -213,11 +213,11 @@ def test_evaluate_runs_the_episodes_in_lock_step():
 def test_train_then_eval_on_kitchen(tmp_path, demos):
     run("train.py", "--task", "kitchen", "--method", "rmfp-x1", "--prior", "uni", "--data", str(demos[0]),
         "--max-steps", "3", *TINY, "--out", str(tmp_path))
-    checkpoint = torch.load(tmp_path / "ckpt.pt", weights_only=True)
+    checkpoint = policy.load_checkpoint(tmp_path)
     assert checkpoint["manifold"] == "Product(Euclidean(3), Sphere(3), Euclidean(2))"
     assert checkpoint["prior"]["sphere"] == "uni"
     assert checkpoint["config"]["lambda_semi"] == 1.0  # the paper's weight of L_semi off spherical LASA
-    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "1", "--threads", "1").stdout
+    out = run("eval.py", "--ckpt", str(tmp_path), "--nfe", "1", "--episodes", "1", "--threads", "1").stdout
     assert "(kitchen, step 3)" in out and "RMF-x1" in out and "NFE 1" in out
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
     assert len(results) == 1 and len(results[0]["per_episode"]) == 1
@@ -234,7 +234,7 @@ def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos):
     assert table["steps"] == {"rfmp-hemi": 2}
     assert (tmp_path / "table" / "nfe_sweep.png").read_bytes()[:4] == b"\x89PNG"
     # asked for another NFE, the trained run is evaluated again, not retrained
-    ckpt = tmp_path / "table" / "rfmp-hemi-seed0" / "ckpt.pt"
+    ckpt = tmp_path / "table" / "rfmp-hemi-seed0" / "ckpt" / "model.safetensors"
     written = ckpt.stat().st_mtime_ns
     run("-m", "benchmarks.kitchen_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
         "--data", str(demos[0]), "--epochs", "1", "--episodes", "1", "--expert-episodes", "0", "--nfe", "1", "2",
@@ -252,7 +252,7 @@ def test_eval_picks_the_newest_checkpoint_of_the_task(tmp_path, monkeypatch):
         evaluation.newest_checkpoint("kitchen")
     for age, name in ((100, "kitchen-rfmp-seed0"), (0, "lasa-WShape-rmfp-x1-seed0")):  # the LASA run is newer
         (tmp_path / "runs" / name).mkdir(parents=True)
-        (tmp_path / "runs" / name / "ckpt.pt").write_bytes(b"")
-        os.utime(tmp_path / "runs" / name / "ckpt.pt", (1e9 - age, 1e9 - age))
-    assert evaluation.newest_checkpoint("kitchen") == pathlib.Path("runs/kitchen-rfmp-seed0/ckpt.pt")
-    assert evaluation.newest_checkpoint() == pathlib.Path("runs/lasa-WShape-rmfp-x1-seed0/ckpt.pt")
+        (tmp_path / "runs" / name / "ckpt").mkdir()
+        os.utime(tmp_path / "runs" / name / "ckpt", (1e9 - age, 1e9 - age))
+    assert evaluation.newest_checkpoint("kitchen") == pathlib.Path("runs/kitchen-rfmp-seed0/ckpt")
+    assert evaluation.newest_checkpoint() == pathlib.Path("runs/lasa-WShape-rmfp-x1-seed0/ckpt")

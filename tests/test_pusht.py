@@ -236,7 +236,7 @@ def demos(tmp_path_factory):
 def test_train_then_eval_on_pusht(tmp_path, demos):
     run("train.py", "--task", "pusht", "--method", "rmfp-v", "--data", str(demos), "--max-steps", "3",
         *TINY, "--out", str(tmp_path))
-    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "2", "--episodes", "2",
+    out = run("eval.py", "--ckpt", str(tmp_path), "--nfe", "1", "2", "--episodes", "2",
               "--threads", "1").stdout
     assert "(pusht, step 3)" in out and "RMF-v" in out and "NFE 2" in out
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
@@ -281,7 +281,7 @@ def test_image_training_data_are_the_frames_of_the_recorded_states(demos):
 def test_train_then_eval_on_pusht_images(tmp_path, demos):
     run("train.py", "--task", "pusht", "--obs", "image", "--method", "rmfp-x1", "--data", str(demos),
         "--max-steps", "2", "--batch-size", "4", *TINY, "--out", str(tmp_path))
-    out = run("eval.py", "--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "1", "--episodes", "2", "--threads", "1").stdout
+    out = run("eval.py", "--ckpt", str(tmp_path), "--nfe", "1", "--episodes", "2", "--threads", "1").stdout
     assert "(pusht, step 2)" in out and "RMF-x1" in out
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
     scores = results[0]["per_episode"]

@@ -269,7 +269,7 @@ def test_train_on_transport_cameras(tmp_path):
     robomimic.write_hdf5(tmp_path / "images.hdf5", demos, robomimic.env_args("transport", cameras=True))
     run("train.py", "--task", "transport", "--obs", "image", "--method", "rfmp", "--data",
         str(tmp_path / "images.hdf5"), "--max-steps", "1", "--batch-size", "4", *TINY, "--out", str(tmp_path / "run"))
-    checkpoint = load_checkpoint(tmp_path / "run" / "ckpt.pt")
+    checkpoint = load_checkpoint(tmp_path / "run")
     assert checkpoint["net"]["cameras"] == {k: [8, 8] for k in cams} and checkpoint["net"]["obs_dim"] == 59
     views, _ = robomimic.training_data("transport", options("transport", data=str(tmp_path / "images.hdf5"),
                                                             obs="image"))

@@ -24,8 +24,8 @@ LASA = ["--task", "lasa", "--data", "CShape", *TINY]
 
 def test_train_then_eval_produce_checkpoint_json_and_png(tmp_path):
     run("train.py", *LASA, "--method", "rmfp-v", "--epochs", "1", "--max-steps", "6", "--out", str(tmp_path))
-    ckpt = tmp_path / "ckpt.pt"
-    assert ckpt.is_file() and not list(tmp_path.glob("*.tmp"))
+    ckpt = tmp_path / "ckpt"
+    assert (ckpt / "model.safetensors").is_file() and not list(tmp_path.glob("*.tmp"))
     state = policy.load_checkpoint(ckpt)
     assert state["step"] == 6 and state["config"]["method"] == "rmfp-v" and state["manifold"] == "Sphere(2)"
     assert state["config"]["lambda_semi"] == 5.0  # the paper's weight of L_semi on spherical LASA
@@ -39,7 +39,7 @@ def test_train_then_eval_produce_checkpoint_json_and_png(tmp_path):
 
 
 def final_weights(folder):
-    return policy.load_checkpoint(folder / "ckpt.pt")["model"]
+    return policy.load_checkpoint(folder / "ckpt", training=True)["model"]
 
 
 def test_killed_and_resumed_run_equals_uninterrupted_run(tmp_path):
@@ -50,12 +50,12 @@ def test_killed_and_resumed_run_equals_uninterrupted_run(tmp_path):
     process = subprocess.Popen([sys.executable, "train.py", *args, "--out", str(broken)], cwd=ROOT,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while not (broken / "ckpt.pt").exists() and time.time() < deadline:
+    while not (broken / "ckpt").exists() and time.time() < deadline:
         time.sleep(0.01)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
-    killed_at = policy.load_checkpoint(broken / "ckpt.pt")["step"]
-    total = policy.load_checkpoint(whole / "ckpt.pt")["step"]
+    killed_at = policy.load_checkpoint(broken / "ckpt")["step"]
+    total = policy.load_checkpoint(whole / "ckpt")["step"]
     assert 0 < killed_at < total
     run("train.py", *args, "--out", str(broken), "--resume")
     resumed, uninterrupted = final_weights(broken), final_weights(whole)
@@ -68,19 +68,19 @@ def test_killed_and_resumed_run_equals_uninterrupted_run(tmp_path):
 def test_resume_accepts_a_checkpoint_older_than_an_option_only_at_its_default(tmp_path):
     args = [*LASA, "--method", "rfmp", "--epochs", "1", "--checkpoint-every", "2"]
     run("train.py", *args, "--max-steps", "2", "--out", str(tmp_path))
-    state = policy.load_checkpoint(tmp_path / "ckpt.pt")
+    state = policy.load_checkpoint(tmp_path / "ckpt", training=True)
     del state["config"]["prior_scale"]  # as written before that option existed
-    policy.save_checkpoint(tmp_path / "ckpt.pt", {k: v for k, v in state.items() if k != "format"})
+    policy.save_checkpoint(tmp_path / "ckpt", state)
     run("train.py", *args, "--max-steps", "4", "--out", str(tmp_path), "--resume")
-    assert policy.load_checkpoint(tmp_path / "ckpt.pt")["step"] == 4
+    assert policy.load_checkpoint(tmp_path / "ckpt")["step"] == 4
     result = run("train.py", *args, "--prior-scale", "2", "--max-steps", "6", "--out", str(tmp_path), "--resume",
                  check=False)
     assert result.returncode and "prior_scale" in result.stderr
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
-    path = tmp_path / "ckpt.pt"
-    policy.save_checkpoint(path, {"step": 1})
+    train.main([*LASA, "--max-steps", "2", "--out", str(tmp_path)])
+    state = policy.load_checkpoint(tmp_path / "ckpt", training=True)
 
     def crash(obj, f):
         f.write(b"partial")
@@ -88,15 +88,30 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
     monkeypatch.setattr(torch, "save", crash)
     with pytest.raises(KeyboardInterrupt):
-        policy.save_checkpoint(path, {"step": 2})
-    assert policy.load_checkpoint(path)["step"] == 1 and [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]
+        policy.save_checkpoint(tmp_path / "ckpt", {**state, "step": 3})
+    assert policy.load_checkpoint(tmp_path / "ckpt")["step"] == 2 and [p.name for p in tmp_path.iterdir()] == ["ckpt"]
+    # a crash between the two renames leaves the previous checkpoint as ckpt.old, which is read
+    (tmp_path / "ckpt").rename(tmp_path / "ckpt.old")
+    assert policy.load_checkpoint(tmp_path)["step"] == 2
 
 
 def test_truncated_and_foreign_checkpoints_get_clear_errors(tmp_path):
-    good = tmp_path / "good.pt"
-    policy.save_checkpoint(good, {"step": 3, "weights": torch.randn(1000)})
+    train.main([*LASA, "--max-steps", "2", "--out", str(tmp_path / "run")])
+    good = tmp_path / "run" / "ckpt"
+    weights = (good / "model.safetensors").read_bytes()
+    (good / "model.safetensors").write_bytes(weights[: len(weights) // 2])
+    with pytest.raises(ValueError, match="model.safetensors is not readable"):
+        policy.load_checkpoint(good)
+    (good / "config.json").write_text('{"format": "rmfp-checkpoint-v2", "step"')
+    with pytest.raises(ValueError, match="config.json is not a readable checkpoint config"):
+        policy.load_checkpoint(good)
+    (good / "config.json").write_text('{"model_type": "bert"}')
+    with pytest.raises(ValueError, match="config.json is not an RMFP checkpoint"):
+        policy.load_checkpoint(good)
+    former = tmp_path / "former.pt"
+    torch.save({"format": "rmfp-checkpoint-v1", "step": 3, "weights": torch.randn(1000)}, former)
     truncated = tmp_path / "truncated.pt"
-    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    truncated.write_bytes(former.read_bytes()[: former.stat().st_size // 2])
     with pytest.raises(ValueError, match="truncated.pt is not a readable checkpoint"):
         policy.load_checkpoint(truncated)
     foreign = tmp_path / "foreign.pt"
@@ -107,6 +122,29 @@ def test_truncated_and_foreign_checkpoints_get_clear_errors(tmp_path):
         policy.load_checkpoint(tmp_path / "missing.pt")
     result = run("eval.py", "--ckpt", str(truncated), check=False)
     assert result.returncode and "not a readable checkpoint" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_policy_loads_from_config_and_safetensors_alone_and_acts_as_the_former_file(tmp_path, monkeypatch):
+    train.main([*LASA, "--method", "rmfp-v", "--max-steps", "3", "--out", str(tmp_path)])
+    state = policy.load_checkpoint(tmp_path / "ckpt", training=True)
+    former = {k: v for k, v in state.items() if k != "format"}
+    torch.save({"format": "rmfp-checkpoint-v1", **former}, tmp_path / "ckpt.pt")  # the layout before safetensors
+    obs = np.zeros((4, 2, 3)) + [0.1, 0.0, 0.99]
+    before = policy.policy_from_checkpoint(policy.load_checkpoint(tmp_path / "ckpt.pt"))(
+        obs, 2, torch.Generator().manual_seed(0))
+    (tmp_path / "ckpt" / "optimizer.pt").unlink()  # a policy needs config.json and model.safetensors only
+    import pickle
+
+    def no_pickle(*args, **kwargs):
+        raise AssertionError("unpickling while loading a policy")
+    monkeypatch.setattr(pickle, "Unpickler", no_pickle)
+    monkeypatch.setattr(torch, "load", no_pickle)
+    after = policy.Policy.from_pretrained(tmp_path)(obs, 2, torch.Generator().manual_seed(0))
+    np.testing.assert_array_equal(after, before)
+    config = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert config["manifold"] == "Sphere(2)" and config["net"]["obs_dim"] == 3 and config["horizons"]["prediction"] == 16
+    with pytest.raises(FileNotFoundError, match="has no optimizer.pt: it can be evaluated but not resumed"):
+        policy.load_checkpoint(tmp_path / "ckpt", training=True)
 
 
 def test_command_line_comes_from_the_dataclasses():
@@ -128,7 +166,7 @@ def test_lasa_table_benchmark_runs_end_to_end(tmp_path):
     assert set(table["table"]) == {"rfmp", "rmfp-v"} and len(table["table"]["rfmp"]) == 4
     assert (out / "nfe_sweep.png").read_bytes()[:4] == b"\x89PNG"
     # a second call keeps the finished runs instead of training them again
-    ckpt = out / "CShape-rfmp-seed0" / "ckpt.pt"
+    ckpt = out / "CShape-rfmp-seed0" / "ckpt"
     written = ckpt.stat().st_mtime_ns
     again = run("-m", "benchmarks.lasa_table", "--out", str(out), "--shapes", "CShape", "--methods", "rfmp", "rmfp-v",
                 "--epochs", "1", "--", *LASA[4:], "--max-steps", "3")
@@ -156,13 +194,13 @@ def test_a_signal_checkpoints_the_current_step_and_the_printed_resume_equals_the
     process = subprocess.Popen([sys.executable, "train.py", *args, "--out", str(stopped)], cwd=ROOT,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
-    while not (stopped / "ckpt.pt").exists() and time.time() < deadline:
+    while not (stopped / "ckpt").exists() and time.time() < deadline:
         time.sleep(0.01)
     process.send_signal(getattr(signal, name))
     out, err = process.communicate(timeout=120)
     assert process.returncode == 130 and "Traceback" not in err, err
-    step = policy.load_checkpoint(stopped / "ckpt.pt")["step"]
-    total = policy.load_checkpoint(whole / "ckpt.pt")["step"]
+    step = policy.load_checkpoint(stopped / "ckpt")["step"]
+    total = policy.load_checkpoint(whole / "ckpt")["step"]
     assert 5 <= step < total and f"stopped by {name} at step {step} of {total}; checkpoint" in err
     resume = shlex.split(err.split("resume with: ")[1].splitlines()[0])
     assert resume[:2] == ["python", "train.py"] and resume[-1] == "--resume"
@@ -176,7 +214,7 @@ def test_resume_keeps_the_options_the_run_started_with_and_needs_a_checkpoint(tm
                 "--max-steps", "4", "--out", str(tmp_path)])
     train.main(["--task", "lasa", "--data", "CShape", "--method", "rfmp", "--max-steps", "6", "--out", str(tmp_path),
                 "--resume", "--threads", "1"])
-    config = policy.load_checkpoint(tmp_path / "ckpt.pt")["config"]
+    config = policy.load_checkpoint(tmp_path / "ckpt")["config"]
     assert config["lr"] == 0.01 and config["epochs"] == 2 and config["checkpoint_every"] == 3
     assert config["net"]["down_dims"] == (8, 16) and config["max_steps"] == 6
     with pytest.raises(FileNotFoundError, match=f"--resume: no checkpoint in {tmp_path / 'none'}"):
@@ -202,13 +240,13 @@ def test_eval_keeps_the_scores_of_other_nfes_and_names_bad_input(tmp_path):
     import eval as evaluate
 
     train.main([*LASA, "--method", "rmfp-x1", "--max-steps", "2", "--out", str(tmp_path)])
-    evaluate.main(["--ckpt", str(tmp_path), "--nfe", "1", "--threads", "1"])  # a run folder: its ckpt.pt
-    evaluate.main(["--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "2", "1", "--threads", "1"])
+    evaluate.main(["--ckpt", str(tmp_path), "--nfe", "1", "--threads", "1"])  # a run folder: its ckpt/.pt
+    evaluate.main(["--ckpt", str(tmp_path / "ckpt"), "--nfe", "2", "1", "--threads", "1"])
     first = json.loads((tmp_path / "eval.json").read_text())["results"]
-    evaluate.main(["--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "5", "--threads", "1"])
+    evaluate.main(["--ckpt", str(tmp_path / "ckpt"), "--nfe", "5", "--threads", "1"])
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
     assert [r["nfe"] for r in results] == [1, 2, 5] and results[:2] == first
-    evaluate.main(["--ckpt", str(tmp_path / "ckpt.pt"), "--nfe", "5", "--seed", "3", "--threads", "1"])
+    evaluate.main(["--ckpt", str(tmp_path / "ckpt"), "--nfe", "5", "--seed", "3", "--threads", "1"])
     assert [r["nfe"] for r in json.loads((tmp_path / "eval.json").read_text())["results"]] == [5]  # other draws
     for nfe in ("0", "-1"):
         with pytest.raises(ValueError, match=f"--nfe must be at least 1 .*got {nfe}"):
@@ -220,7 +258,7 @@ def test_eval_keeps_the_scores_of_other_nfes_and_names_bad_input(tmp_path):
     with pytest.raises(ValueError, match=r"text.pt is not a readable checkpoint: not a torch file \(it starts with"):
         policy.load_checkpoint(tmp_path / "text.pt")
     (tmp_path / "folder").mkdir()
-    with pytest.raises(FileNotFoundError, match="is a folder without a ckpt.pt"):
+    with pytest.raises(FileNotFoundError, match="is a folder without a checkpoint"):
         evaluate.main(["--ckpt", str(tmp_path / "folder")])
 
 
