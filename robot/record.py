@@ -16,6 +16,11 @@ written atomically once the episode ends, so that a crash or Ctrl-C loses at mos
                              front, wrist (T, H, W, 3) uint8, front_time, wrist_time (T,)
 
 Episodes already in OUT are kept and numbered after; envs/yam.py reads the folder for train.py --task yam.
+
+--format lerobot writes LeRobot's dataset format (v3.0) instead, for train.py --task lerobot --data OUT
+(robot/lerobot_format.py, needs the lerobot extra): action and observation.state (j1..j6 and the gripper,
+as above), observation.velocity and observation.effort (the torques), observation.images.front and
+observation.images.wrist as mp4, at fps = --hz (a whole number), each episode with the --task string.
 """
 import dataclasses
 import io
@@ -75,6 +80,11 @@ class Args:
     is 0.4 s, or --reply-timeout if longer)"""
     wait: bool = True
     """wait for Enter before each episode (always off with --sim)"""
+    format: str = "rmfp"
+    """rmfp (meta.json and episode_NNNN.npz, for train.py --task yam) or lerobot (LeRobot's dataset v3.0, for
+    train.py --task lerobot)"""
+    task: str = "demonstration"
+    """--format lerobot: the task string stored with every episode (LeRobot's meta/tasks.parquet)"""
 
 
 def write_meta(folder, meta):
@@ -103,6 +113,27 @@ def save_episode(folder, index, steps):
 def next_index(folder):
     found = sorted(pathlib.Path(folder).glob("episode_*.npz"))
     return int(found[-1].stem.split("_")[1]) + 1 if found else 0
+
+
+def lerobot_writer(args):
+    """The LeRobot dataset writer of --format lerobot, its features those of save_episode's steps."""
+    try:
+        from robot.lerobot_format import Writer
+    except ModuleNotFoundError as missing:
+        raise ModuleNotFoundError(f"--format lerobot needs {missing.name}: pip install -e \".[lerobot]\"",
+                                  name=missing.name) from None
+    vectors = {"action": NAMES, "observation.state": NAMES, "observation.velocity": NAMES,
+               "observation.effort": NAMES}
+    return Writer(args.out, args.hz, vectors, {f"observation.images.{c}": tuple(args.image_size) for c in CAMERAS},
+                  robot_type="i2rt_yam")
+
+
+def save_lerobot_episode(writer, steps, task):
+    """One episode's steps into the LeRobot dataset; returns its meta/episodes file."""
+    arrays = {"action": [s["action"] for s in steps], "observation.state": [s["state"] for s in steps],
+              "observation.velocity": [s["velocity"] for s in steps], "observation.effort": [s["torque"] for s in steps],
+              **{f"observation.images.{c}": np.stack([s[c] for s in steps]) for c in CAMERAS}}
+    return writer.save_episode(arrays, task)
 
 
 def observe(arm, cameras, size, start, previous=None):
@@ -184,14 +215,18 @@ def main(argv=None):
         raise ValueError(f"--source must be leader or hand, got {args.source!r}")
     if len(args.image_size) != 2 or min(args.image_size) < 1:
         raise ValueError(f"--image-size takes a height and a width, got {args.image_size}")
-    write_meta(args.out, {"format": FORMAT, "hz": args.hz, "image_size": list(args.image_size),
-                          "cameras": list(CAMERAS), "state": list(NAMES), "action": list(NAMES),
-                          "source": args.source})
+    if args.format not in ("rmfp", "lerobot"):
+        raise ValueError(f"--format must be rmfp or lerobot, got {args.format!r}")
+    writer = lerobot_writer(args) if args.format == "lerobot" else None
+    if writer is None:
+        write_meta(args.out, {"format": FORMAT, "hz": args.hz, "image_size": list(args.image_size),
+                              "cameras": list(CAMERAS), "state": list(NAMES), "action": list(NAMES),
+                              "source": args.source})
     arm, leader, cameras, sims = open_setup(args)
-    saved, index = [], next_index(args.out)
+    saved, index = [], 0
     try:
         for _ in range(args.episodes):
-            index = next_index(args.out)
+            index = next_index(args.out) if writer is None else len(writer.episodes())
             if args.sim:
                 from robot.sim import scripted_hand
                 sims[-1].guide(scripted_hand(index))
@@ -200,7 +235,8 @@ def main(argv=None):
             with tqdm(total=int(round(args.seconds * args.hz)), desc=f"episode {index}", unit="step",
                       disable=not sys.stderr.isatty()) as bar:
                 steps = record_episode(arm, leader, cameras, args, bar)
-            saved.append(save_episode(args.out, index, steps))
+            saved.append(save_episode(args.out, index, steps) if writer is None else
+                         save_lerobot_episode(writer, steps, args.task))
     except KeyboardInterrupt:
         print("stopped; the episode in progress was not saved", file=sys.stderr)
     except ArmHalted as error:
