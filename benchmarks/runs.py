@@ -32,7 +32,8 @@ def train_and_eval(folder, train_options, eval_options, epochs):
     if not trained:
         train_cmd = [sys.executable, "train.py", *map(str, train_options), "--epochs", str(epochs), "--threads", "1",
                      "--out", str(folder)]
-        commands.append(("train_s", train_cmd + (["--resume"] if any((folder / n).exists() for n in ("ckpt", "ckpt.pt")) else [])))
+        begun = any((folder / name).exists() for name in ("ckpt", "ckpt.pt"))  # ckpt.pt: the former layout
+        commands.append(("train_s", train_cmd + (["--resume"] if begun else [])))
     commands.append(("eval_s", [sys.executable, "eval.py", "--ckpt", str(folder), *eval_options,
                                 "--threads", "1"]))
     times = {"train_s": record["train_s"]} if trained and "train_s" in record else {}
