@@ -174,7 +174,7 @@ def _frames_at(decoded, wanted, path, name):
         if len(times) > 1 else np.zeros(len(wanted), int)
     off = np.abs(times[nearest] - wanted)
     if off.max() > TOLERANCE_S:
-        k = int(off.argmax())
+        k = int(np.argmax(off > TOLERANCE_S))
         raise ValueError(f"{path}: the feature {name!r} has no frame at {wanted[k]:.4f} s (the nearest is "
                          f"{times[nearest[k]]:.4f} s); the video and the data's timestamps disagree")
     return frames[nearest]
