@@ -56,7 +56,7 @@ def episodes_of(lengths, seed=0):
     return out
 
 
-def info_json(folder, version, **paths):
+def info_json(folder, version, lengths, **paths):
     vector = lambda n: {"dtype": "float32", "shape": [n], "names": None}  # noqa: E731
     features = {"action": vector(8), "observation.state": vector(7),
                 "observation.images.top": {"dtype": "video", "shape": [*SIZE, 3],
@@ -66,7 +66,9 @@ def info_json(folder, version, **paths):
                 "timestamp": {"dtype": "float32", "shape": [1], "names": None}}
     (folder / "meta").mkdir(parents=True, exist_ok=True)
     (folder / "meta" / "info.json").write_text(json.dumps(
-        {"codebase_version": version, "fps": FPS, "chunks_size": 1000, "features": features, **paths}))
+        {"codebase_version": version, "fps": FPS, "chunks_size": 1000, "features": features, **paths,
+         "total_episodes": len(lengths), "total_frames": sum(lengths), "total_tasks": 1, "robot_type": None,
+         "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "splits": {"train": f"0:{len(lengths)}"}}))
 
 
 def frame_columns(action, state, episode, start):
@@ -81,7 +83,7 @@ def frame_columns(action, state, episode, start):
 def write_v3(folder, episodes):
     """LeRobot v3.0 as LeRobot writes it: episodes 0 and 1 share data/chunk-000/file-000.parquet and one mp4 (the
     second from from_timestamp on); the last is alone in file-001."""
-    info_json(folder, "v3.0", data_path="data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+    info_json(folder, "v3.0", [len(a) for a, _ in episodes], data_path="data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
               video_path="videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
     files = [[0, 1], [2]]
     rows, start = [], 0
@@ -103,6 +105,12 @@ def write_v3(folder, episodes):
                 {k: pa.concat_arrays([c[k] for c in columns]) for k in columns[0]})
         mp4(folder / f"videos/observation.images.top/chunk-000/file-{file_index:03d}.mp4", np.concatenate(frames))
     pq.write_table(pa.Table.from_pylist(rows), _made(folder / "meta/episodes/chunk-000/file-000.parquet"))
+    pandas = {"index_columns": ["task"], "column_indexes": [], "columns": [  # LeRobot reads the tasks with pandas
+        {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+         "metadata": None},
+        {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None}]}
+    tasks = pa.table({"task_index": [0], "task": ["push"]})
+    pq.write_table(tasks.replace_schema_metadata({"pandas": json.dumps(pandas)}), folder / "meta/tasks.parquet")
     return folder
 
 
@@ -113,7 +121,7 @@ def _made(path):
 
 def write_v21(folder, episodes):
     """LeRobot v2.1: meta/episodes.jsonl, a parquet and an mp4 per episode."""
-    info_json(folder, "v2.1", data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+    info_json(folder, "v2.1", [len(a) for a, _ in episodes], data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
               video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
     lines, start = [], 0
     for e, (action, state) in enumerate(episodes):
@@ -122,6 +130,7 @@ def write_v21(folder, episodes):
         lines.append(json.dumps({"episode_index": e, "tasks": ["push"], "length": len(action)}))
         start += len(action)
     (folder / "meta" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    (folder / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": "push"}) + "\n")
     return folder
 
 
