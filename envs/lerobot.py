@@ -210,7 +210,7 @@ def load_episodes(folder, cameras=True):
             table = _read_parquet(path, columns if v2 else [*columns, "index"])
             tables[path] = table, 0 if v2 else int(table.column("index").to_numpy().min())
         table, first = tables[path]
-        rows = table.slice(start - first, length)
+        rows = table.slice(max(start - first, 0), length)
         episode_column = rows.column("episode_index").to_numpy()
         if len(rows) != length or (episode_column != index).any():
             raise ValueError(f"{path}: episode {index} should have {length} rows from index {start} (meta/episodes), "
@@ -295,7 +295,10 @@ class Data:
         self.info, episodes = load_episodes(self.folder, cameras=options.obs == "cameras")
         self.manifold, self.blocks = parse_manifold(spec, episodes[0]["action"].shape[1], f"--data {options.data}")
         if options.obs == "cameras" and set(episodes[0]) == {"action", "state"}:
-            raise ValueError(f"{self.folder}/meta/info.json has no video feature; train with --obs state")
+            images = [k for k, f in self.info["features"].items() if f.get("dtype") == "image"]
+            raise ValueError(f"{self.folder}/meta/info.json has no video feature" + (
+                f" (its image features {', '.join(images)}, PNG in parquet, are not read)" if images else "")
+                + "; train with --obs state")
         for episode in episodes:
             _check_spheres(episode["action"], self.blocks, f"{self.folder}")
         if not 0 <= options.holdout < len(episodes):
@@ -354,8 +357,9 @@ def evaluate(policy, options):
 
 def table(name, results):
     """Open-loop errors per NFE: mean |error| of the Euclidean coordinates, geodesic error of the spheres (rad)."""
-    return envs.nfe_table(name, results, (("R^k |err|", "euclidean_error", 9, ".4f"),
-                                          ("S^k (rad)", "sphere_error", 9, ".4f")))
+    columns = (("R^k |err|", "euclidean_error", 9, ".4f"), ("S^k (rad)", "sphere_error", 9, ".4f"),
+               ("chunks", "chunks", 6, "d"))
+    return envs.nfe_table(name, results, tuple(c for c in columns if not np.isnan(results[0][c[1]])))
 
 
 class LeRobotTask(envs.Task):

@@ -272,6 +272,7 @@ def test_the_yam_records_to_lerobot_and_trains_on_it(tmp_path):
     assert pq.read_table(data / "meta/tasks.parquet").column("task").to_pylist() == ["wave"]
     run("train.py", "--task", "lerobot", "--data", str(data), "--holdout", "1", "--max-steps", "2", "--batch-size",
         "8", *TINY, "--out", str(tmp_path / "run"))
-    run("eval.py", "--ckpt", str(tmp_path / "run"), "--nfe", "1", "--threads", "1")
+    out = run("eval.py", "--ckpt", str(tmp_path / "run"), "--nfe", "1", "--threads", "1").stdout
     scores = json.loads((tmp_path / "run" / "eval.json").read_text())["results"][0]
     assert scores["chunks"] == 4 and np.isfinite(scores["euclidean_error"])  # 25 held-out steps: 0, 8, 16, 24
+    assert "R^k |err|" in out and "S^k" not in out  # R^7: no spherical block to score
