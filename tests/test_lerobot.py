@@ -123,13 +123,17 @@ def write_v21(folder, episodes):
     """LeRobot v2.1: meta/episodes.jsonl, a parquet and an mp4 per episode."""
     info_json(folder, "v2.1", [len(a) for a, _ in episodes], data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
               video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
-    lines, start = [], 0
+    lines, stats, start = [], [], 0
     for e, (action, state) in enumerate(episodes):
         parquet(folder / f"data/chunk-000/episode_{e:06d}.parquet", frame_columns(action, state, e, start))
         mp4(folder / f"videos/chunk-000/observation.images.top/episode_{e:06d}.mp4", frames_of(e, len(action)))
         lines.append(json.dumps({"episode_index": e, "tasks": ["push"], "length": len(action)}))
+        stats.append(json.dumps({"episode_index": e, "stats": {k: {  # v2.1's per-episode statistics
+            "min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(), "std": x.std(0).tolist(),
+            "count": [len(x)]} for k, x in (("action", action), ("observation.state", state))}}))
         start += len(action)
     (folder / "meta" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    (folder / "meta" / "episodes_stats.jsonl").write_text("\n".join(stats) + "\n")
     (folder / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": "push"}) + "\n")
     return folder
 
