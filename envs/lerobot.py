@@ -26,8 +26,9 @@ The layout read, every path from meta/info.json's templates (LeRobot's own names
 the recorded observations, against the recorded actions: the mean |error| of the Euclidean coordinates (the
 dataset's units) and the mean geodesic distance of the spherical blocks (rad; up to sign for quaternions).
 
-Exports: TASKS (the "lerobot" Task), To, Tp, Ta, parse_data, parse_manifold, read_info, load_episodes,
-training_data, evaluate, table.
+Exports: TASKS (the "lerobot" Task, a LeRobotTask: its action manifold is set when training_data reads --data),
+To, Tp, Ta, parse_data, parse_manifold, read_info, load_episodes, camera_name, pin_quaternions, training_data,
+evaluate, table.
 """
 import json
 import pathlib
@@ -169,9 +170,9 @@ def _frames_at(decoded, wanted, path, name):
     times, frames = decoded
     order = np.argsort(times)
     times, frames = times[order], frames[order]
-    nearest = np.clip(np.searchsorted(times, wanted), 1, len(times) - 1)
-    nearest = np.where(np.abs(times[nearest - 1] - wanted) <= np.abs(times[nearest] - wanted), nearest - 1, nearest) \
-        if len(times) > 1 else np.zeros(len(wanted), int)
+    after = np.clip(np.searchsorted(times, wanted), 0, len(times) - 1)
+    before = np.clip(after - 1, 0, None)
+    nearest = np.where(np.abs(times[before] - wanted) < np.abs(times[after] - wanted), before, after)
     off = np.abs(times[nearest] - wanted)
     if off.max() > TOLERANCE_S:
         k = int(np.argmax(off > TOLERANCE_S))
