@@ -20,18 +20,20 @@ FPS, SIZE = 10, (16, 16)
 
 
 def frames_of(episode, length):
-    """Solid frames that name their episode and step: red 10 k, green 60 episode."""
+    """Solid frames that name their episode and step: red 20 k, green 60 episode."""
     frames = np.zeros((length, *SIZE, 3), np.uint8)
-    frames[..., 0] = 10 * np.arange(length)[:, None, None]
+    frames[..., 0] = 20 * np.arange(length)[:, None, None]
     frames[..., 1] = 60 * episode
     return frames
 
 
-def mp4(path, frames):
+def mp4(path, frames, codec="libx264"):
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=FPS)
+        stream = container.add_stream(codec, rate=FPS)
         stream.width, stream.height, stream.pix_fmt = SIZE[1], SIZE[0], "yuv420p"
+        if codec == "libsvtav1":  # LeRobot's own encoder settings
+            stream.options = {"crf": "30", "g": "2", "preset": "12"}
         for k, image in enumerate(frames):
             frame = av.VideoFrame.from_ndarray(image, format="rgb24")
             frame.pts = k
@@ -81,8 +83,8 @@ def frame_columns(action, state, episode, start):
 
 
 def write_v3(folder, episodes):
-    """LeRobot v3.0 as LeRobot writes it: episodes 0 and 1 share data/chunk-000/file-000.parquet and one mp4 (the
-    second from from_timestamp on); the last is alone in file-001."""
+    """LeRobot v3.0 as LeRobot writes it: episodes 0 and 1 share data/chunk-000/file-000.parquet and one H.264 mp4
+    (the second from from_timestamp on); the last is alone in file-001, its video AV1 as LeRobot encodes it."""
     info_json(folder, "v3.0", [len(a) for a, _ in episodes], data_path="data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
               video_path="videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
     files = [[0, 1], [2]]
@@ -103,7 +105,8 @@ def write_v3(folder, episodes):
             start, seconds = start + len(action), seconds + len(action) / FPS
         parquet(folder / f"data/chunk-000/file-{file_index:03d}.parquet",
                 {k: pa.concat_arrays([c[k] for c in columns]) for k in columns[0]})
-        mp4(folder / f"videos/observation.images.top/chunk-000/file-{file_index:03d}.mp4", np.concatenate(frames))
+        mp4(folder / f"videos/observation.images.top/chunk-000/file-{file_index:03d}.mp4", np.concatenate(frames),
+            ("libx264", "libsvtav1")[file_index])
     pq.write_table(pa.Table.from_pylist(rows), _made(folder / "meta/episodes/chunk-000/file-000.parquet"))
     pandas = {"index_columns": ["task"], "column_indexes": [], "columns": [  # LeRobot reads the tasks with pandas
         {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
@@ -154,9 +157,10 @@ def test_episodes_frames_and_vectors_are_read_where_the_metadata_puts_them(v3, t
     for e, (episode, (action, state)) in enumerate(zip(episodes, episodes_of(LENGTHS))):
         np.testing.assert_array_equal(episode["action"], action)
         np.testing.assert_array_equal(episode["state"], state)
-        # frame k of episode e, also after another episode in the same mp4: red 10 k, green 60 e (H.264's error)
-        np.testing.assert_allclose(episode["top"][:, 8, 8, 0], 10 * np.arange(len(action)), atol=4)
-        np.testing.assert_allclose(episode["top"][:, 8, 8, 1], 60 * e, atol=4)
+        # frame k of episode e, also after another episode in the same mp4: red 20 k, green 60 e, to the codecs'
+        # error (under half a step, so that no other frame would pass)
+        np.testing.assert_allclose(episode["top"][:, 8, 8, 0], 20 * np.arange(len(action)), atol=9)
+        np.testing.assert_allclose(episode["top"][:, 8, 8, 1], 60 * e, atol=9)
     assert set(lerobot.load_episodes(folder, cameras=False)[1][0]) == {"action", "state"}
 
 
@@ -231,7 +235,7 @@ def test_the_writer_round_trips_and_writes_each_episode_atomically(tmp_path, mon
     assert pq.read_table(tmp_path / "meta/tasks.parquet").to_pydict() == {"task_index": [0, 1], "task": ["pull", "push"]}
     for e, (episode, (action, _)) in enumerate(zip(episodes, made)):
         np.testing.assert_array_equal(episode["action"], action)
-        np.testing.assert_allclose(episode["top"][:, 8, 8, :2], np.stack([10 * np.arange(len(action)),
+        np.testing.assert_allclose(episode["top"][:, 8, 8, :2], np.stack([20 * np.arange(len(action)),
                                                                            np.full(len(action), 60 * e)], 1), atol=4)
     before = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file())
     real = pq.write_table
