@@ -131,7 +131,8 @@ def lerobot_writer(args):
 def save_lerobot_episode(writer, steps, task):
     """One episode's steps into the LeRobot dataset; returns its meta/episodes file."""
     arrays = {"action": [s["action"] for s in steps], "observation.state": [s["state"] for s in steps],
-              "observation.velocity": [s["velocity"] for s in steps], "observation.effort": [s["torque"] for s in steps],
+              "observation.velocity": [s["velocity"] for s in steps],
+              "observation.effort": [s["torque"] for s in steps],
               **{f"observation.images.{c}": np.stack([s[c] for s in steps]) for c in CAMERAS}}
     return writer.save_episode(arrays, task)
 

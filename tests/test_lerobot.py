@@ -85,7 +85,8 @@ def frame_columns(action, state, episode, start):
 def write_v3(folder, episodes):
     """LeRobot v3.0 as LeRobot writes it: episodes 0 and 1 share data/chunk-000/file-000.parquet and one H.264 mp4
     (the second from from_timestamp on); the last is alone in file-001, its video AV1 as LeRobot encodes it."""
-    info_json(folder, "v3.0", [len(a) for a, _ in episodes], data_path="data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+    info_json(folder, "v3.0", [len(a) for a, _ in episodes],
+              data_path="data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
               video_path="videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
     files = [[0, 1], [2]]
     rows, start = [], 0
@@ -124,7 +125,8 @@ def _made(path):
 
 def write_v21(folder, episodes):
     """LeRobot v2.1: meta/episodes.jsonl, a parquet and an mp4 per episode."""
-    info_json(folder, "v2.1", [len(a) for a, _ in episodes], data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+    info_json(folder, "v2.1", [len(a) for a, _ in episodes],
+              data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
               video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
     lines, stats, start = [], [], 0
     for e, (action, state) in enumerate(episodes):
@@ -232,7 +234,8 @@ def test_the_writer_round_trips_and_writes_each_episode_atomically(tmp_path, mon
                              "observation.images.top": frames_of(e, len(action))}, "push" if e else "pull")
     info, episodes = lerobot.load_episodes(tmp_path)
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"], info["fps"]) == (2, 11, 2, FPS)
-    assert pq.read_table(tmp_path / "meta/tasks.parquet").to_pydict() == {"task_index": [0, 1], "task": ["pull", "push"]}
+    tasks = pq.read_table(tmp_path / "meta/tasks.parquet").to_pydict()
+    assert tasks == {"task_index": [0, 1], "task": ["pull", "push"]}
     for e, (episode, (action, _)) in enumerate(zip(episodes, made)):
         np.testing.assert_array_equal(episode["action"], action)
         np.testing.assert_allclose(episode["top"][:, 8, 8, :2], np.stack([20 * np.arange(len(action)),
