@@ -4,9 +4,9 @@
 feature as R^n; `DIR#action=R6xS3xR1` splits it, in order, into blocks R^k (Euclidean) and S^k (unit vectors
 of k + 1 coordinates, normalised on reading). An S3 block is read as a unit quaternion, whose sign is
 arbitrary: every quaternion is pinned to the hemisphere of the training episodes' Frechet mean, the rule of
-envs/kitchen.py (Sec. III-C). --obs state feeds observation.state; --obs cameras (the default where the
-dataset has videos) adds every video feature, decoded with PyAV at the size it was recorded at, under the
-name that follows observation.images. (dots made underscores). To = 2, Tp = 16, Ta = 8, as on the arm.
+envs/kitchen.py (Sec. III-C). --obs state feeds observation.state; --obs cameras (the default) adds every
+video feature, decoded with PyAV at the size it was recorded at, under the name that follows
+observation.images. or observation. (dots made underscores). To = 2, Tp = 16, Ta = 8, as on the arm.
 
 The layout read, every path from meta/info.json's templates (LeRobot's own names; v3.0 first):
 
@@ -182,8 +182,12 @@ def _frames_at(decoded, wanted, path, name):
 
 
 def camera_name(feature):
-    """observation.images.front -> front: the name train.py's encoder gives the camera."""
-    return (feature[len(IMAGE_PREFIX):] if feature.startswith(IMAGE_PREFIX) else feature).replace(".", "_")
+    """observation.images.front -> front, observation.image -> image: the name train.py's encoder gives the camera
+    (a network's module names take no dots)."""
+    for prefix in (IMAGE_PREFIX, "observation."):
+        if feature.startswith(prefix):
+            return feature[len(prefix):].replace(".", "_")
+    return feature.replace(".", "_")
 
 
 def load_episodes(folder, cameras=True):

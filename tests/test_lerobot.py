@@ -164,6 +164,8 @@ def test_episodes_frames_and_vectors_are_read_where_the_metadata_puts_them(v3, t
         np.testing.assert_allclose(episode["top"][:, 8, 8, 0], 20 * np.arange(len(action)), atol=9)
         np.testing.assert_allclose(episode["top"][:, 8, 8, 1], 60 * e, atol=9)
     assert set(lerobot.load_episodes(folder, cameras=False)[1][0]) == {"action", "state"}
+    assert [lerobot.camera_name(k) for k in ("observation.images.top", "observation.image", "observation.images.a.b")] \
+        == ["top", "image", "a_b"]
 
 
 def test_the_action_manifold_is_named_in_data_and_quaternions_are_pinned(v3):
