@@ -256,6 +256,11 @@ def test_the_writer_round_trips_and_writes_each_episode_atomically(tmp_path, mon
     assert [p for p in after if p not in before] == [
         "videos/observation.images.top/chunk-000/file-002.mp4"]  # an mp4 of no episode, whole, that the next replaces
     assert len(lerobot.load_episodes(tmp_path)[1]) == 2 and not list(tmp_path.rglob("*.tmp"))
+    (tmp_path / "meta/info.json").unlink()  # as if a crash came between an episode's row and info.json
+    writer.save_episode({"action": made[1][0], "observation.state": made[1][1],
+                         "observation.images.top": frames_of(2, 5)}, "push")
+    info, episodes = lerobot.load_episodes(tmp_path)
+    assert (info["total_episodes"], info["total_frames"], len(episodes)) == (3, 16, 3)  # rebuilt from every episode
     with pytest.raises(ValueError, match="recorded with other fps"):
         lerobot_format.Writer(tmp_path, 30, vectors, {"observation.images.top": SIZE})
     with pytest.raises(ValueError, match="fps is a whole number"):
@@ -289,3 +294,15 @@ def test_the_yam_records_to_lerobot_and_trains_on_it(tmp_path):
     scores = json.loads((tmp_path / "run" / "eval.json").read_text())["results"][0]
     assert scores["chunks"] == 4 and np.isfinite(scores["euclidean_error"])  # 25 held-out steps: 0, 8, 16, 24
     assert "R^k |err|" in out and "S^k" not in out  # R^7: no spherical block to score
+
+
+def test_a_missing_extra_is_named(monkeypatch):
+    real = envs.importlib.import_module
+
+    def without_pyarrow(name):
+        if name == "envs.lerobot":
+            raise ModuleNotFoundError("No module named 'pyarrow'", name="pyarrow")
+        return real(name)
+    monkeypatch.setattr(envs.importlib, "import_module", without_pyarrow)
+    with pytest.raises(ModuleNotFoundError, match=r'--task lerobot needs its simulator: pip install -e "\.\[lerobot\]"'):
+        envs.load("lerobot")
