@@ -304,5 +304,6 @@ def test_a_missing_extra_is_named(monkeypatch):
             raise ModuleNotFoundError("No module named 'pyarrow'", name="pyarrow")
         return real(name)
     monkeypatch.setattr(envs.importlib, "import_module", without_pyarrow)
-    with pytest.raises(ModuleNotFoundError, match=r'--task lerobot needs its simulator: pip install -e "\.\[lerobot\]"'):
+    with pytest.raises(ModuleNotFoundError,
+                       match=r'--task lerobot needs its simulator: pip install -e "\.\[lerobot\]"'):
         envs.load("lerobot")
