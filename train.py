@@ -238,7 +238,8 @@ def main(argv=None):
     obs, chunks = as_observation(obs), torch.as_tensor(chunks, dtype=torch.float32)
     state_obs = obs["state"] if isinstance(obs, dict) else obs
     n_windows, horizon, action_dim = chunks.shape
-    A, M = task.action_manifold, Power(task.action_manifold, horizon)
+    A = task.manifold(options)
+    M = Power(A, horizon)
 
     normalizer = Normalizer.fit(obs)
     obs, chunks = select(normalizer(obs), device=device), chunks.to(device)

@@ -80,6 +80,8 @@ class Task:
     """whether the run folder's name carries --data (LASA's shape)"""
     save_figure: Callable | None = None
     """(results, path, title) -> None: eval.py's picture, or None for a task without one"""
+    manifold_of: Callable | None = None
+    """options -> the action manifold, for a task whose --data names it (LeRobot); None: action_manifold"""
 
     def options(self, data=None, obs=None, holdout=0, episodes=None, horizon=None):
         """Options with each None replaced by the task's default, checked against what the task accepts."""
@@ -106,6 +108,10 @@ class Task:
         if self.expert and options.data == self.data and not pathlib.Path(options.data).exists():
             importlib.import_module(self.expert).record_default(self.name, options)
         return self.windows(options)
+
+    def manifold(self, options):
+        """The action manifold A of the task with these options."""
+        return self.action_manifold if self.manifold_of is None else self.manifold_of(options)
 
     def run_name(self, options):
         return f"{self.name}-{options.data}" if self.data_in_run_name else self.name

@@ -26,7 +26,7 @@ The layout read, every path from meta/info.json's templates (LeRobot's own names
 the recorded observations, against the recorded actions: the mean |error| of the Euclidean coordinates (the
 dataset's units) and the mean geodesic distance of the spherical blocks (rad; up to sign for quaternions).
 
-Exports: TASKS (the "lerobot" Task, a LeRobotTask: its action manifold is set when training_data reads --data),
+Exports: TASKS (the "lerobot" Task: its action manifold, action_manifold(options), is named in --data),
 To, Tp, Ta, parse_data, parse_manifold, read_info, load_episodes, camera_name, pin_quaternions, training_data,
 evaluate, table.
 """
@@ -327,12 +327,12 @@ class Data:
 
 def training_data(options):
     """Every window of the training episodes: obs (N, To, d) or a dict of (N, To, ...), chunks (N, Tp, D)."""
-    return _windows(options)[:2]
+    return _windows(options)
 
 
 def _windows(options):
     data = Data(options)
-    return (*data.windows(data.train), data.manifold)
+    return data.windows(data.train)
 
 
 def evaluate(policy, options):
@@ -367,21 +367,22 @@ def table(name, results):
     return envs.nfe_table(name, results, tuple(c for c in columns if not np.isnan(results[0][c[1]])))
 
 
+def action_manifold(options):
+    """The action manifold that --data names (DIR#action=SPEC), from meta/info.json's action shape alone."""
+    folder, spec = parse_data(options.data)
+    info = read_info(folder)
+    return parse_manifold(spec, _feature(info, folder, "action")["shape"][0], f"--data {options.data}")[0]
+
+
 class LeRobotTask(envs.Task):
-    """envs.Task whose action manifold is named with --data (DIR#action=SPEC) and so known once the data is read:
-    training_data sets action_manifold (None before), the one member train.py reads after it."""
+    """envs.Task whose --data is a folder with the action manifold after a '#'."""
 
     def check_data(self, options):
         folder, _ = parse_data(options.data)
         if not folder.exists():
             raise FileNotFoundError(f"--data {options.data}: no such folder {folder}")
 
-    def training_data(self, options):
-        obs, chunks, manifold = _windows(options)
-        object.__setattr__(self, "action_manifold", manifold)  # frozen: set once per read, never by a caller
-        return obs, chunks
-
 
 TASKS = {"lerobot": LeRobotTask(
     "lerobot", None, To, Tp, Ta, EPOCHS, data="data/lerobot", obs_kinds=("cameras", "state"),
-    windows=training_data, evaluate=evaluate, table=table, holdout=True)}
+    windows=training_data, evaluate=evaluate, table=table, holdout=True, manifold_of=action_manifold)}

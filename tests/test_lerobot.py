@@ -173,14 +173,15 @@ def test_the_action_manifold_is_named_in_data_and_quaternions_are_pinned(v3):
     assert str(lerobot.parse_manifold(None, 8, "")[0]) == "Euclidean(8)"
     options = task.options(data=f"{v3}#action=R3xS3xR1", obs="state", holdout=1)
     obs, chunks = task.training_data(options)
-    assert repr(task.action_manifold) == "Product(Euclidean(3), Sphere(3), Euclidean(1))"
+    assert repr(task.manifold(options)) == "Product(Euclidean(3), Sphere(3), Euclidean(1))"
     assert obs.shape == (21, 2, 7) and chunks.shape == (21, 16, 8)
     q, raw = chunks[:, 0, 3:7], np.concatenate([a for a, _ in episodes_of(LENGTHS)[:2]])[:, 3:7]
     np.testing.assert_allclose(np.abs(q), np.abs(raw), atol=1e-6)  # the same rotations, q or -q
     mean = np.array([0.9, 0.1, 0.3, 0.2]) / np.linalg.norm([0.9, 0.1, 0.3, 0.2])
     assert (q @ mean > 0).all() and (raw @ mean < 0).any()  # all on one hemisphere, the raw ones were not
     cameras, _ = task.training_data(task.options(data=str(v3), holdout=1))
-    assert cameras["top"].shape == (21, 2, *SIZE, 3) and repr(task.action_manifold) == "Euclidean(8)"
+    assert cameras["top"].shape == (21, 2, *SIZE, 3)
+    assert repr(task.manifold(task.options(data=str(v3)))) == "Euclidean(8)"
     for spec, message in (("R3xS3", "action=R3xS3 has 7 coordinates, the action feature 8"),
                           ("R3xQ3xR1", "'Q3' is not R<k> or S<k>"), ("R2xS3xR2", r"action\[2:6\] is named S3")):
         with pytest.raises(ValueError, match=message):
