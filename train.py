@@ -47,7 +47,7 @@ class NetArgs:
 class Args:
     task: str = "lasa"
     """benchmark to train on: lasa (spherical LASA), pusht (spherical Push-T), kitchen (Franka Kitchen), yam
-    (the real arm's recordings), toolhang or transport (Robomimic)"""
+    (the real arm's recordings), toolhang or transport (Robomimic), lerobot (a LeRobot dataset folder)"""
     method: str = "rmfp-x1"
     """rmfp-x1 (endpoint head), rmfp-v (velocity head), or a baseline: rfmp, rdp-eps, rdp-x, dp"""
     data: str | None = None
@@ -58,7 +58,7 @@ class Args:
     """observation kind (default: the task's first): state everywhere; image on pusht, toolhang and transport;
     cameras (the default) or state on yam"""
     holdout: int = 0
-    """yam only: the last K recorded episodes left out of training, for eval.py's open-loop score"""
+    """yam and lerobot: the last K recorded episodes left out of training, for eval.py's open-loop score"""
     epochs: int | None = None
     """passes over the training windows (default: the task's; 100 on lasa, 10 on pusht, 20 on kitchen, 50 on
     yam and robomimic)"""

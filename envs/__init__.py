@@ -126,7 +126,7 @@ def load(name):
     except ModuleNotFoundError as missing:
         if name not in EXTRAS or (missing.name or "").split(".")[0] in ("envs", "manifolds"):
             raise
-        raise ModuleNotFoundError(f"--task {name} needs its simulator: pip install -e \".[{EXTRAS[name]}]\" "
+        raise ModuleNotFoundError(f"--task {name} needs its extra: pip install -e \".[{EXTRAS[name]}]\" "
                                   f"({missing})", name=missing.name) from missing
     return module.TASKS[name]
 

@@ -111,6 +111,6 @@ def test_a_task_whose_simulator_is_missing_names_its_extra(monkeypatch):
             raise ModuleNotFoundError("No module named 'pymunk'", name="pymunk")
         return real(name)
     monkeypatch.setattr(envs.importlib, "import_module", without_pymunk)
-    with pytest.raises(ModuleNotFoundError, match=r'--task pusht needs its simulator: pip install -e "\.\[pusht\]"'):
+    with pytest.raises(ModuleNotFoundError, match=r'--task pusht needs its extra: pip install -e "\.\[pusht\]"'):
         envs.load("pusht")
     assert envs.load("lasa").name == "lasa"

@@ -306,5 +306,5 @@ def test_a_missing_extra_is_named(monkeypatch):
         return real(name)
     monkeypatch.setattr(envs.importlib, "import_module", without_pyarrow)
     with pytest.raises(ModuleNotFoundError,
-                       match=r'--task lerobot needs its simulator: pip install -e "\.\[lerobot\]"'):
+                       match=r'--task lerobot needs its extra: pip install -e "\.\[lerobot\]"'):
         envs.load("lerobot")
