@@ -2,12 +2,12 @@
 
     python -m benchmarks.pusht_table [--quick] [--jobs N] [--episodes 50] [--out runs/pusht_table]
 
-Trains on Diffusion Policy's 206 human demonstrations, pusht_cchi_v7_replay.zarr, where
-../shared/data/pusht holds them (or --data names them), else on the scripted expert's (generated if
-missing, python -m envs.pusht_expert); trains rdp-eps, rdp-x, rfmp, rmfp-v and rmfp-x1 with train.py (seeded; finished runs are kept and
-unfinished ones resume from their checkpoint), evaluates every run with eval.py on the 50 evaluation
-episodes and prints the table beside the paper's numbers, with the expert's own coverage score on the
-same episodes as the ceiling. Runs go to parallel processes of one torch thread each. Writes
+Trains rdp-eps, rdp-x, rfmp, rmfp-v and rmfp-x1 with train.py (seeded; finished runs are kept and unfinished
+ones resume from their checkpoint) on Diffusion Policy's 206 human demonstrations, pusht_cchi_v7_replay.zarr,
+where ../shared/data/pusht holds them (or --data names them), else on the scripted expert's (generated if
+missing, python -m envs.pusht_expert); evaluates every run with eval.py on the 50 evaluation episodes and
+prints the table beside the paper's numbers, with our scripted expert's coverage score on the same
+episodes below. Runs go to parallel processes of one torch thread each. Writes
 table.json to the output folder. --quick trains each run for a fifth of the default budget; extra
 options after -- go to train.py.
 """
