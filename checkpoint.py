@@ -51,8 +51,8 @@ def _plain(x):
     return x
 
 
-def _write(path, write, mode="wb"):
-    with open(path, mode) as f:
+def _write(path, write):
+    with open(path, "wb") as f:
         write(f)
         f.flush()
         os.fsync(f.fileno())
@@ -83,7 +83,6 @@ def _write_folder(new, state):
     step = state["step"]
     config = {"format": FORMAT, **{k: _plain(state[k]) for k in ("config", "step", "world_size", "manifold", "net",
                                                                    "prior", "normalizer", "horizons")}}
-    config["config"]["net"]["down_dims"] = list(config["config"]["net"]["down_dims"])
     weights = {k: v.detach().contiguous().cpu() for k, v in state["ema"].items()}
     save_file(weights, str(new / WEIGHTS), metadata={"format": FORMAT, "step": str(step)})
     os.chmod(new / WEIGHTS, 0o644)  # as the other files (safetensors writes 0600)

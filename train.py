@@ -203,7 +203,10 @@ def set_threads(requested, processes=1):
     when other work keeps its cores busy (load average above half a core), or under torchrun. Several threads
     compete with that work and slow every step (measured on 2 cores: see the README)."""
     if requested is None:
-        busy = os.getloadavg()[0] > 0.5 if hasattr(os, "getloadavg") else True
+        try:
+            busy = os.getloadavg()[0] > 0.5
+        except (AttributeError, OSError):  # no load average (Windows): assume other work
+            busy = True
         requested = 1 if busy or processes > 1 else TORCH_THREADS
     torch.set_num_threads(requested)
     return requested

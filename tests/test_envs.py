@@ -103,14 +103,15 @@ def test_no_file_edits_sys_path():
     assert not edits, f"run scripts as python -m package.module instead: {edits}"
 
 
-def test_a_task_whose_simulator_is_missing_names_its_extra(monkeypatch):
+@pytest.mark.parametrize("task, package", [("pusht", "pymunk"), ("lerobot", "pyarrow")])
+def test_a_task_whose_simulator_is_missing_names_its_extra(monkeypatch, task, package):
     real = envs.importlib.import_module
 
-    def without_pymunk(name):
-        if name == "envs.pusht":
-            raise ModuleNotFoundError("No module named 'pymunk'", name="pymunk")
+    def without(name):
+        if name == f"envs.{envs.MODULES[task]}":
+            raise ModuleNotFoundError(f"No module named {package!r}", name=package)
         return real(name)
-    monkeypatch.setattr(envs.importlib, "import_module", without_pymunk)
-    with pytest.raises(ModuleNotFoundError, match=r'--task pusht needs its extra: pip install -e "\.\[pusht\]"'):
-        envs.load("pusht")
+    monkeypatch.setattr(envs.importlib, "import_module", without)
+    with pytest.raises(ModuleNotFoundError, match=rf'--task {task} needs its extra: pip install -e "\.\[{task}\]"'):
+        envs.load(task)
     assert envs.load("lasa").name == "lasa"

@@ -295,16 +295,3 @@ def test_the_yam_records_to_lerobot_and_trains_on_it(tmp_path):
     scores = json.loads((tmp_path / "run" / "eval.json").read_text())["results"][0]
     assert scores["chunks"] == 4 and np.isfinite(scores["euclidean_error"])  # 25 held-out steps: 0, 8, 16, 24
     assert "R^k |err|" in out and "S^k" not in out  # R^7: no spherical block to score
-
-
-def test_a_missing_extra_is_named(monkeypatch):
-    real = envs.importlib.import_module
-
-    def without_pyarrow(name):
-        if name == "envs.lerobot":
-            raise ModuleNotFoundError("No module named 'pyarrow'", name="pyarrow")
-        return real(name)
-    monkeypatch.setattr(envs.importlib, "import_module", without_pyarrow)
-    with pytest.raises(ModuleNotFoundError,
-                       match=r'--task lerobot needs its extra: pip install -e "\.\[lerobot\]"'):
-        envs.load("lerobot")
