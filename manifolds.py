@@ -22,7 +22,7 @@ vectors. At the cut locus (y = -x on a sphere) Log is not unique; we return one 
 Priors (Sec. III-C): `StandardGaussian` on Euclidean factors, `WrappedGaussian`, `UniformSphere` and
 `UniformHemisphere` on spherical ones, `ProductPrior` to combine them and `make_prior` to build the
 paper's default from demonstrated points (`sphere_means` gives the centres it uses); `frechet_mean` and
-`flip_to_hemisphere` (quaternion sign). `manifold_from_repr` rebuilds a manifold from its repr.
+`flip_to_hemisphere` and `pin_sign` (quaternion sign). `manifold_from_repr` rebuilds a manifold from its repr.
 """
 import ast
 
@@ -266,6 +266,20 @@ def frechet_mean(manifold, points, steps=200, tol=1e-10):
 def flip_to_hemisphere(q, center):
     """Replace q by -q wherever <q, center> < 0: pins unit quaternions to the hemisphere of `center`."""
     return torch.where((q * center).sum(-1, keepdim=True) < 0, -q, q)
+
+
+def pin_sign(q):
+    """Unit quaternions q (N, 4) of either sign -> (the same rotations on the hemisphere of their Frechet mean,
+    that mean). The first flip uses the principal axis of sum_i q_i q_i^T (the eigenvector of its largest
+    eigenvalue, signed so that its largest coordinate is positive): it sees q and -q alike, so neither result
+    depends on the order or the signs of the quaternions."""
+    if q.dim() != 2 or q.shape[0] == 0:
+        raise ValueError(f"pin_sign expects quaternions shaped (N, 4) with N > 0, got {tuple(q.shape)}")
+    _, vectors = torch.linalg.eigh(q.T @ q)
+    axis = vectors[:, -1]
+    axis = axis * torch.sign(axis[axis.abs().argmax()])
+    mean = frechet_mean(Sphere(q.shape[-1] - 1), flip_to_hemisphere(q, axis))
+    return flip_to_hemisphere(q, mean), mean
 
 
 class StandardGaussian:

@@ -47,7 +47,7 @@ import torch
 
 import envs
 from envs.kitchen_control import FINGER_MAX, PoseController
-from manifolds import Euclidean, Product, Sphere, flip_to_hemisphere, frechet_mean
+from manifolds import Euclidean, Product, Sphere, pin_sign
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Product(Euclidean(3), Sphere(3), Euclidean(2))
@@ -77,12 +77,9 @@ def from_action(action):
 
 def pin_quaternions(quaternions):
     """Quaternions (N, 4) of either sign -> the same rotations on the hemisphere of their Frechet mean, and
-    that mean. The mean is taken after a first flip onto the hemisphere of the first quaternion, signed so
-    that its largest coordinate is positive: neither depends on the signs that forward kinematics returned."""
-    q = torch.as_tensor(np.asarray(quaternions, float))
-    reference = q[0] * torch.sign(q[0][q[0].abs().argmax()])
-    mean = frechet_mean(Sphere(3), flip_to_hemisphere(q, reference))
-    return flip_to_hemisphere(q, mean).numpy(), mean.numpy()
+    that mean (manifolds.pin_sign: neither depends on the order or the signs that forward kinematics returned)."""
+    q, mean = pin_sign(torch.as_tensor(np.asarray(quaternions, float)))
+    return q.numpy(), mean.numpy()
 
 
 def state_observation(observation):

@@ -41,7 +41,7 @@ import pyarrow.parquet as pq
 import torch
 
 import envs
-from manifolds import Euclidean, Product, Sphere, flip_to_hemisphere, frechet_mean
+from manifolds import Euclidean, Product, Sphere, flip_to_hemisphere, pin_sign
 
 To, Tp, Ta = 2, 16, 8
 EPOCHS = 50  # untuned, as the arm's
@@ -264,7 +264,7 @@ def _image_shape(feature):
 
 def pin_quaternions(actions, blocks, mean=None):
     """actions (N, D) with each S3 block normalised and flipped onto the hemisphere of its Frechet mean (computed
-    here when `mean` is None, as envs/kitchen.py's pin_quaternions); other sphere blocks normalised. Returns
+    here when `mean` is None, manifolds.pin_sign); other sphere blocks normalised. Returns
     (actions, means), the means a list per S3 block."""
     actions, means = actions.copy(), []
     for kind, block in blocks:
@@ -275,11 +275,11 @@ def pin_quaternions(actions, blocks, mean=None):
         if block.stop - block.start == 4:
             q = torch.as_tensor(actions[:, block])
             if mean is None:
-                reference = q[0] * torch.sign(q[0][q[0].abs().argmax()])
-                centre = frechet_mean(Sphere(3), flip_to_hemisphere(q, reference))
+                q, centre = pin_sign(q)
             else:
                 centre = torch.as_tensor(mean[len(means)])
-            actions[:, block] = flip_to_hemisphere(q, centre).numpy()
+                q = flip_to_hemisphere(q, centre)
+            actions[:, block] = q.numpy()
             means.append(centre.numpy())
     return actions, means
 

@@ -6,7 +6,7 @@ import torch
 from analytic import random_point, random_tangent
 
 from manifolds import (Euclidean, Power, Product, Sphere, StandardGaussian, UniformHemisphere, UniformSphere,
-                       WrappedGaussian, flip_to_hemisphere, frechet_mean, make_prior)
+                       WrappedGaussian, flip_to_hemisphere, frechet_mean, make_prior, pin_sign)
 
 KITCHEN = Product(Euclidean(3), Sphere(3), Euclidean(2))
 MANIFOLDS = [Euclidean(3), Sphere(2), Sphere(3), KITCHEN, Power(Sphere(2), 4), Power(KITCHEN, 3)]
@@ -180,6 +180,23 @@ def test_frechet_mean():
     m = frechet_mean(KITCHEN, points)
     torch.testing.assert_close(m[:3], points[:, :3].mean(0))
     torch.testing.assert_close(m[3:7], frechet_mean(Sphere(3), points[:, 3:7]))
+
+
+def test_pin_sign_is_independent_of_order_and_signs():
+    # a wide cluster (0.4 rad per tangent direction) has pairs more than pi/2 apart, so a reference taken from
+    # whichever quaternion comes first splits it differently: before pin_sign, 20 orderings gave means 0.3 rad apart
+    sphere, gen = Sphere(3), torch.Generator().manual_seed(0)
+    centre = sphere.proj(torch.tensor([1.0, 2.0, -1.0, 0.5]))
+    q = sphere.exp(centre, random_tangent(sphere, centre.expand(200, 4), 0.4, gen))
+    q = q * torch.where(torch.rand(200, 1, generator=gen) < 0.5, -1.0, 1.0)
+    pinned, mean = pin_sign(q)
+    assert torch.all((pinned * mean).sum(-1) >= 0)
+    torch.testing.assert_close((pinned * q).sum(-1).abs(), torch.ones(200))  # the same rotations
+    for _ in range(20):
+        order = torch.randperm(200, generator=gen)
+        other = pin_sign(-q[order])[1]
+        assert sphere.dist(mean, other) < 1e-5
+    assert sphere.dist(mean, centre) < 0.15  # near the centre the cluster was drawn around (not -centre)
 
 
 def test_flip_to_hemisphere():
