@@ -177,18 +177,22 @@ def load_minari(path):
 
 def load_d4rl(path):
     """Episodes [(obs (T, 30), actions (T, 9) on A)] of a D4RL kitchen hdf5: observations (N, 60) (joints 9,
-    objects 21, goal 30), actions (N, 9) joint velocities, terminals and timeouts (N,) ending the episodes.
+    objects 21, goal 30), actions (N, 9) joint velocities, terminals (N,) and, where the file has them, timeouts
+    (N,) ending the episodes (D4RL's loader takes timeouts as optional; its kitchen generator writes none).
     Each step's action becomes the pose of the next step's joints (the last step of an episode keeps its own)."""
     import h5py
 
     path = pathlib.Path(path)
     with h5py.File(path, "r") as h5:
         obs, actions = _read(h5, "observations", path).astype(np.float64), _read(h5, "actions", path)
-        ends = _read(h5, "terminals", path).astype(bool) | _read(h5, "timeouts", path).astype(bool)
+        terminals = _read(h5, "terminals", path).astype(bool)
+        timeouts = _read(h5, "timeouts", path).astype(bool) if "timeouts" in h5 else np.zeros_like(terminals)
     n = len(obs)
-    if obs.ndim != 2 or obs.shape[1] != 60 or actions.shape != (n, 9) or ends.shape != (n,):
+    shapes_fit = obs.ndim == 2 and obs.shape[1] == 60 and actions.shape == (n, 9)
+    if not (shapes_fit and terminals.shape == timeouts.shape == (n,)):
         raise ValueError(f"{path}: observations must be (N, 60), actions (N, 9), terminals and timeouts (N,), got "
-                         f"{obs.shape}, {actions.shape} and {ends.shape}")
+                         f"{obs.shape}, {actions.shape}, {terminals.shape} and {timeouts.shape}")
+    ends = terminals | timeouts
     ends[-1] = True
     controller, episodes, start = _controller(), [], 0
     for end in np.flatnonzero(ends) + 1:

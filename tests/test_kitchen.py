@@ -154,6 +154,19 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
     _, mean = kitchen.pin_quaternions(actions[:, 3:7])
     assert np.all(actions[:, 3:7] @ mean > 0)
 
+    # D4RL's kitchen generator writes no timeouts: terminals (1 at each demo's last step) end the episodes
+    with h5py.File(tmp_path / "no_timeouts.hdf5", "w") as h5:
+        h5["observations"], h5["actions"] = flat, np.concatenate([a for _, a in rollouts])
+        h5["terminals"] = (np.arange(10) % 5 == 4).astype(np.float32)
+    no_timeouts = kitchen.load_d4rl(tmp_path / "no_timeouts.hdf5")
+    assert [len(o) for o, _ in no_timeouts] == [5, 5]
+    for (o, a), (o_ref, a_ref) in zip(no_timeouts, d4rl):
+        np.testing.assert_array_equal(o, o_ref), np.testing.assert_array_equal(a, a_ref)
+    with h5py.File(tmp_path / "short_terminals.hdf5", "w") as h5:
+        h5["observations"], h5["actions"], h5["terminals"] = flat, np.zeros((10, 9)), np.zeros(9)
+    with pytest.raises(ValueError, match=r"short_terminals.hdf5: .*terminals and timeouts \(N,\), got .*\(9,\)"):
+        kitchen.load_d4rl(tmp_path / "short_terminals.hdf5")
+
     with h5py.File(tmp_path / "broken.hdf5", "w") as h5:
         h5["observations"] = flat
     with pytest.raises(ValueError, match="broken.hdf5 has no 'actions'"):
