@@ -168,13 +168,19 @@ _FORMER_KEYS = {"shape", "pusht_data", "pusht_obs", "kitchen_data", "yam_data", 
                 "robomimic_data", "robomimic_obs"}
 
 
+# options added since, with the value that earlier runs were trained with: until the pole weight left the
+# velocity head (Sec. III-B-2) both heads were weighted; the diffusion methods always sampled on the trailing grid
+_ADDED = {"weight_velocity": True, "ddim_spacing": "trailing"}
+
+
 def upgrade_config(config):
-    """A config written before the task options became generic, in today's keys; today's pass unchanged."""
-    if "data" in config:
-        return config
-    data, obs, holdout = _FORMER_OPTIONS[config["task"]]
-    new = {k: v for k, v in config.items() if k not in _FORMER_KEYS}
-    new["data"] = config.get(data) or f"data/{config['task']}_expert.hdf5"  # robomimic's empty default
-    new["obs"] = config[obs] if obs else "state"
-    new["holdout"] = config[holdout] if holdout else 0
-    return new
+    """A config written before the task options became generic or before the options of _ADDED, in today's keys;
+    today's pass unchanged."""
+    if "data" not in config:
+        data, obs, holdout = _FORMER_OPTIONS[config["task"]]
+        new = {k: v for k, v in config.items() if k not in _FORMER_KEYS}
+        new["data"] = config.get(data) or f"data/{config['task']}_expert.hdf5"  # robomimic's empty default
+        new["obs"] = config[obs] if obs else "state"
+        new["holdout"] = config[holdout] if holdout else 0
+        config = new
+    return {**_ADDED, **config}

@@ -22,6 +22,7 @@ import envs
 from atomic import write_atomically
 from checkpoint import find_checkpoint, load_checkpoint
 from policy import PAPER_NAMES, policy_from_checkpoint
+from rdp import SPACINGS
 from train import set_threads
 
 
@@ -48,6 +49,8 @@ class Args:
     """evaluation episodes of the closed-loop tasks (default: the protocol's, 50)"""
     horizon: int | None = None
     """steps per evaluation episode (default: the protocol's); shorter for quick looks only"""
+    ddim_spacing: str | None = None
+    """rdp-eps, rdp-x, dp: sample on this DDIM grid, trailing or leading (default: the checkpoint's; see rdp.py)"""
 
 
 def newest_checkpoint(task=""):
@@ -74,7 +77,7 @@ def merged(json_path, record):
         earlier = json.loads(json_path.read_text())
     except ValueError:
         return record
-    same = ("checkpoint", "step", "ema", "seed", "episodes", "horizon")
+    same = ("checkpoint", "step", "ema", "seed", "episodes", "horizon", "ddim_spacing")
     if any(earlier.get(k) != record[k] for k in same):
         print(f"{json_path}: its scores of another checkpoint step or other settings are replaced", file=sys.stderr)
         return record
@@ -89,6 +92,8 @@ def main(argv=None):
         raise ValueError(f"--nfe must be at least 1 (network evaluations per chunk), got {min(args.nfe)}")
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"--threads must be at least 1, got {args.threads}")
+    if args.ddim_spacing not in (None, *SPACINGS):
+        raise ValueError(f"--ddim-spacing must be one of {', '.join(SPACINGS)}, got {args.ddim_spacing!r}")
     ckpt_path = checkpoint_path(args)
     checkpoint = load_checkpoint(ckpt_path, training=args.raw)
     config = checkpoint["config"]
@@ -97,7 +102,7 @@ def main(argv=None):
     task = envs.load(config["task"])
     options = task.options(config["data"], config["obs"], config["holdout"], args.episodes, args.horizon)
     set_threads(args.threads)
-    policy = policy_from_checkpoint(checkpoint, ema=not args.raw)
+    policy = policy_from_checkpoint(checkpoint, ema=not args.raw, spacing=args.ddim_spacing)
     results = []
     for nfe in tqdm(args.nfe, desc="rollouts per NFE", leave=False):
         generator = torch.Generator().manual_seed(args.seed)
@@ -112,7 +117,8 @@ def main(argv=None):
     plain = [{k: v for k, v in r.items() if not isinstance(v, np.ndarray)} for r in results]  # no rollouts
     record = merged(json_path, {"checkpoint": str(ckpt_path), "step": checkpoint["step"], "config": config,
                                 "ema": not args.raw, "seed": args.seed, "episodes": args.episodes,
-                                "horizon": args.horizon, "results": plain})
+                                "horizon": args.horizon, "ddim_spacing": args.ddim_spacing or config["ddim_spacing"],
+                                "results": plain})
     write_atomically(json_path, lambda f: f.write(json.dumps(record, indent=2).encode()))
     figure_path = None
     if task.save_figure is not None:

@@ -24,24 +24,28 @@ from manifolds import Power, make_prior, manifold_from_repr
 from nets import PolicyNet, StateEncoder, VisionEncoder
 
 
-METHODS = {  # name -> constructor(chunk manifold, lambda_anchor, lambda_semi, spherical centres)
-    "rfmp": lambda M, lambda_anchor, lambda_semi, centers: rfmp.RFMP(M),
-    "rmfp-v": lambda M, lambda_anchor, lambda_semi, centers: rmfp.RMFP(M, "v", lambda_anchor, lambda_semi),
-    "rmfp-x1": lambda M, lambda_anchor, lambda_semi, centers: rmfp.RMFP(M, "x1", lambda_anchor, lambda_semi),
-    "rdp-eps": lambda M, lambda_anchor, lambda_semi, centers: rdp.RDP(M, "eps", centers),
-    "rdp-x": lambda M, lambda_anchor, lambda_semi, centers: rdp.RDP(M, "x", centers),
-    "dp": lambda M, lambda_anchor, lambda_semi, centers: rdp.DP(M),
+METHODS = {  # name -> constructor(chunk manifold, settings: the keyword arguments of make_method)
+    "rfmp": lambda M, o: rfmp.RFMP(M),
+    "rmfp-v": lambda M, o: rmfp.RMFP(M, "v", o["lambda_anchor"], o["lambda_semi"],
+                                     weight_velocity=o["weight_velocity"]),
+    "rmfp-x1": lambda M, o: rmfp.RMFP(M, "x1", o["lambda_anchor"], o["lambda_semi"]),
+    "rdp-eps": lambda M, o: rdp.RDP(M, "eps", o["centers"], o["spacing"]),
+    "rdp-x": lambda M, o: rdp.RDP(M, "x", o["centers"], o["spacing"]),
+    "dp": lambda M, o: rdp.DP(M, o["spacing"]),
 }
 
 PAPER_NAMES = {"rfmp": "RFM", "rmfp-v": "RMF-v", "rmfp-x1": "RMF-x1", "rdp-eps": "RDP-eps", "rdp-x": "RDP-x",
                "dp": "DP"}  # as the paper's tables print them
 
 
-def make_method(name, chunk_manifold, lambda_anchor=1.0, lambda_semi=1.0, centers=()):
-    """A method by name; `centers` are the Frechet means of the spherical factors (sphere_means)."""
+def make_method(name, chunk_manifold, lambda_anchor=1.0, lambda_semi=1.0, centers=(), weight_velocity=False,
+                spacing="trailing"):
+    """A method by name. `centers`: the Frechet means of the spherical factors (sphere_means); `weight_velocity`:
+    the pole weight on RMF-v's losses too (rmfp.RMFP); `spacing`: the diffusion methods' DDIM grid (rdp)."""
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}; choose one of {', '.join(METHODS)}")
-    return METHODS[name](chunk_manifold, lambda_anchor, lambda_semi, centers)
+    return METHODS[name](chunk_manifold, {"lambda_anchor": lambda_anchor, "lambda_semi": lambda_semi,
+                                          "centers": centers, "weight_velocity": weight_velocity, "spacing": spacing})
 
 
 def as_observation(obs, dtype=torch.float32):
@@ -119,14 +123,16 @@ def build_net(spec):
     return PolicyNet(spec.pop("action_dim"), encoder, spec.pop("n_times"), **spec)
 
 
-def policy_from_checkpoint(checkpoint, ema=True):
-    """Rebuild the policy (with the EMA weights unless ema=False) from a checkpoint dict alone."""
+def policy_from_checkpoint(checkpoint, ema=True, spacing=None):
+    """Rebuild the policy (with the EMA weights unless ema=False) from a checkpoint dict alone; `spacing` replaces
+    the diffusion methods' DDIM grid of the checkpoint."""
     config = checkpoint["config"]
     action_manifold = manifold_from_repr(checkpoint["manifold"])
     horizon = checkpoint["horizons"]["prediction"]
     prior_spec = checkpoint["prior"]
     method = make_method(config["method"], Power(action_manifold, horizon), config["lambda_anchor"],
-                         config["lambda_semi"], prior_spec["means"])
+                         config["lambda_semi"], prior_spec["means"], config["weight_velocity"],
+                         spacing or config["ddim_spacing"])
     net = build_net(checkpoint["net"])
     net.load_state_dict(checkpoint["ema" if ema else "model"])
     prior = make_prior(action_manifold, sphere=prior_spec["sphere"], scale=prior_spec["scale"], means=prior_spec["means"])

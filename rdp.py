@@ -4,9 +4,14 @@ Schedule: Diffusion Policy's, the cosine schedule with T = 100 training levels k
     beta_k = min(1 - f((k+1)/T) / f(k/T), 0.999),  f(u) = cos^2((u + 0.008)/1.008 * pi/2),
     abar_k = prod_{i <= k} (1 - beta_i).
 The network reads the level as its time input k / T (0 clean, towards 1 noise; the embedding's factor
-100 turns it into DP's integer timestep). The NFE budget K visits the levels T - 1 - round(j T / K),
-j = 0..K-1 ("trailing" spacing: the first evaluation sees the level its input was drawn at), then the
-clean level, abar = 1.
+100 turns it into DP's integer timestep). The NFE budget K visits K levels, noisiest first, then the clean
+level, abar = 1 (`sampling_levels`), on one of two grids:
+    "trailing" (the default)  T - 1 - round(j T / K), j = 0..K-1: [99] at K = 1, [99, 49] at K = 2; the first
+                              evaluation sees the level its input was drawn at.
+    "leading"                 (K - 1 - j) floor(T / K): [0] at K = 1, [50, 0] at K = 2; the default of the
+                              diffusers DDIMScheduler that Diffusion Policy samples with. At K = 1 the network
+                              reads pure noise as the clean level 0, which explains the paper's DP at 0.0 on
+                              Robomimic at 1 NFE. Measured on LASA in RESULTS.md.
 
 DP, on the ambient coordinates taken as a Euclidean space (then Pi_M onto a curved M):
     x_k = sqrt(abar_k) a_1 + sqrt(1 - abar_k) eps,  eps ~ N(0, I),  loss ||eps_theta(x_k, k) - eps||^2;
@@ -28,7 +33,7 @@ variance-exploding version: Exp of an ever wider tangent Gaussian piles up at a_
              carried by parallel transport along the geodesic through o and a1_hat to the next mean,
              a_k' = Exp_{m_k'(a1_hat)}(sqrt(1 - abar_k') Gamma(xi_hat)); on a Euclidean manifold this is DDIM.
 
-Exports: alphas_cumprod, sampling_levels, RDP (heads "eps" and "x"), DP.
+Exports: alphas_cumprod, SPACINGS, sampling_levels, RDP (heads "eps" and "x"), DP.
 """
 import math
 
@@ -47,11 +52,18 @@ def alphas_cumprod(n_levels=T, dtype=torch.float64):
     return torch.cumprod(1 - betas, 0)
 
 
-def sampling_levels(nfe, n_levels=T):
-    """The K = nfe levels the sampler visits, noisiest first."""
+SPACINGS = ("trailing", "leading")  # the DDIM grids of sampling_levels
+
+
+def sampling_levels(nfe, n_levels=T, spacing="trailing"):
+    """The K = nfe levels the sampler visits, noisiest first, on the "trailing" or "leading" grid."""
     if not 1 <= nfe <= n_levels:
         raise ValueError(f"nfe must be between 1 and {n_levels}, got {nfe}")
-    return [n_levels - 1 - round(j * n_levels / nfe) for j in range(nfe)]
+    if spacing == "trailing":
+        return [n_levels - 1 - round(j * n_levels / nfe) for j in range(nfe)]
+    if spacing == "leading":
+        return [(nfe - 1 - j) * (n_levels // nfe) for j in range(nfe)]
+    raise ValueError(f"DDIM spacing must be one of {', '.join(SPACINGS)}, got {spacing!r}")
 
 
 class RDP:
@@ -62,9 +74,10 @@ class RDP:
 
     n_times = 1
 
-    def __init__(self, manifold, head="x", centers=()):
+    def __init__(self, manifold, head="x", centers=(), spacing="trailing"):
         if head not in ("eps", "x"):
             raise ValueError(f"head must be 'eps' or 'x', got {head!r}")
+        sampling_levels(1, spacing=spacing)  # an unknown spacing fails here, not at the first sample
         action = manifold.factor if isinstance(manifold, Power) else manifold
         factors = action.factors if isinstance(action, Product) else (action,)
         if sum(isinstance(f, Sphere) for f in factors) != len(centers):
@@ -73,7 +86,7 @@ class RDP:
         remaining = list(centers)
         self.origin = torch.cat([torch.zeros(f.ambient_dim, dtype=torch.float64) if isinstance(f, Euclidean)
                                  else remaining.pop(0) for f in factors])  # o, (D,)
-        self.manifold, self.head = manifold, head
+        self.manifold, self.head, self.spacing = manifold, head, spacing
         self.terminal = make_prior(action, sphere="wrapped", scale=1.0, means=[c.float() for c in centers])
         abar = alphas_cumprod()
         self.abar = torch.cat([abar, torch.ones(1, dtype=abar.dtype)])  # index T: the clean level
@@ -131,7 +144,7 @@ class RDP:
     @torch.no_grad()
     def sample(self, net, a0, cond, nfe):
         M, a = self.manifold, a0
-        levels = [torch.full((a0.shape[0],), k, dtype=torch.long, device=a0.device) for k in sampling_levels(nfe)]
+        levels = [torch.full((a0.shape[0],), k, dtype=torch.long, device=a0.device) for k in sampling_levels(nfe, spacing=self.spacing)]
         for k, k_next in zip(levels, levels[1:] + [torch.full_like(levels[0], T)]):
             a1_hat = self.estimate_clean(net, a, k, cond)
             m_now, m_next = self.mean(a1_hat, k), self.mean(a1_hat, k_next)
@@ -145,8 +158,9 @@ class DP:
 
     n_times = 1
 
-    def __init__(self, manifold):
-        self.manifold = manifold
+    def __init__(self, manifold, spacing="trailing"):
+        sampling_levels(1, spacing=spacing)
+        self.manifold, self.spacing = manifold, spacing
         self.abar = alphas_cumprod()
 
     def draw(self, shape, dtype=torch.float32, device=None):
@@ -168,7 +182,7 @@ class DP:
 
     @torch.no_grad()
     def sample(self, net, a0, cond, nfe):
-        levels = sampling_levels(nfe)
+        levels = sampling_levels(nfe, spacing=self.spacing)
         x = a0
         for k, k_next in zip(levels, levels[1:] + [None]):
             abar = self.abar[k].to(x.dtype)

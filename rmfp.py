@@ -56,15 +56,17 @@ def bootstrap_target(net, manifold, head, a_s, s, r, t, cond):
     return average_velocity(manifold, a_s, a_t, s, t)  # Eq. (6), the right side of Eq. (5)
 
 
-def semigroup_loss(manifold, a_s, u_st, target, r, eps=0.1):
-    """E || w(r) (u_theta(a_s, s, t) - u_hat) ||^2_{a_s}."""
-    residual = as_time(pole_weight(r, eps), a_s) * (u_st - target)
+def semigroup_loss(manifold, a_s, u_st, target, w=None):
+    """E || w (u_theta(a_s, s, t) - u_hat) ||^2_{a_s}, with per-sample weights w (B,): the pole weight w(r) on the
+    endpoint head, none (None) on the velocity head."""
+    residual = u_st - target if w is None else as_time(w, a_s) * (u_st - target)
     return manifold.inner(a_s, residual, residual).mean()  # Eq. (9)
 
 
-def anchor_loss(manifold, a_s, u_ss, da_s, s, eps=0.1):
-    """E || w(s) (u_theta(a_s, s, s) - da_s) ||^2_{a_s}."""
-    residual = as_time(pole_weight(s, eps), a_s) * (u_ss - da_s)
+def anchor_loss(manifold, a_s, u_ss, da_s, w=None):
+    """E || w (u_theta(a_s, s, s) - da_s) ||^2_{a_s}, with per-sample weights w (B,): the pole weight w(s) on the
+    endpoint head, none (None) on the velocity head."""
+    residual = u_ss - da_s if w is None else as_time(w, a_s) * (u_ss - da_s)
     return manifold.inner(a_s, residual, residual).mean()  # Eq. (10)
 
 
@@ -109,13 +111,20 @@ class RMFP:
 
     n_times = 2
 
-    def __init__(self, manifold, head="x1", lambda_anchor=1.0, lambda_semi=1.0, eps=0.1):
+    def __init__(self, manifold, head="x1", lambda_anchor=1.0, lambda_semi=1.0, eps=0.1, weight_velocity=False):
         if head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {head!r}")
         if not lambda_anchor > 0:
             raise ValueError(f"lambda_anchor must be > 0 (the anchor is the only term that sees data), got {lambda_anchor}")
         self.manifold, self.head, self.eps = manifold, head, eps
         self.lambda_anchor, self.lambda_semi = lambda_anchor, lambda_semi
+        self.weighted = head == "x1" or weight_velocity
+
+    def weight(self, tau):
+        """The pole weight w(tau) where the head needs it, else None. Sec. III-B-2: the endpoint head of Eq. (11)
+        divides by 1 - s and so needs w; the velocity head has no denominator and, as the paper says, no w
+        (weight_velocity=True applies it there too, as this code did before; measured in RESULTS.md)."""
+        return pole_weight(tau, self.eps) if self.weighted else None
 
     def draw(self, shape, dtype=torch.float32, device=None):
         """The random times of one step for chunks of `shape` (B, Tp, D): the anchor time and s <= r <= t."""
@@ -133,8 +142,8 @@ class RMFP:
         both = None if cond is None else torch.cat([cond, cond])
         u = u_theta(net, M, head, torch.cat([a_anchor, a_s]), torch.cat([d["s_anchor"], d["s"]]),
                     torch.cat([d["s_anchor"], d["t"]]), both)  # (2B, Tp, D): u(a_sa, s_a, s_a) and u(a_s, s, t)
-        anchor = anchor_loss(M, a_anchor, u[:n], da_anchor, d["s_anchor"], self.eps)
-        semi = semigroup_loss(M, a_s, u[n:], target, d["r"], self.eps)
+        anchor = anchor_loss(M, a_anchor, u[:n], da_anchor, self.weight(d["s_anchor"]))
+        semi = semigroup_loss(M, a_s, u[n:], target, self.weight(d["r"]))
         loss = total_loss(anchor, semi, self.lambda_anchor, self.lambda_semi)
         return loss, {"anchor": anchor.detach(), "semi": semi.detach()}
 

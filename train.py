@@ -29,6 +29,7 @@ import envs
 from manifolds import SPHERE_PRIORS, Power, make_prior, sphere_means
 from checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from policy import METHODS, Normalizer, as_observation, build_net, make_method, select
+from rdp import SPACINGS
 
 
 @dataclasses.dataclass
@@ -77,10 +78,17 @@ class Args:
     lambda_semi: float | None = None
     """weight of L_semi, Eq. (12) (default: the task's, the paper's: 5 on spherical LASA, 1 elsewhere)"""
     prior: str | None = None
-    """prior on spherical factors: hemi (uniform on the hemisphere of the Frechet mean), uni, or wrapped
-    (default: the task's, hemi)"""
+    """prior on spherical factors: wrapped (a wrapped Gaussian at the Frechet mean of the demonstrated actions),
+    hemi (uniform on the hemisphere of that mean) or uni (default: the task's, wrapped as the paper's Sec. III-C;
+    hemi on lasa and kitchen, as its Sec. IV)"""
     prior_scale: float = 1.0
     """standard deviation of the wrapped Gaussian prior (prior = wrapped only)"""
+    weight_velocity: bool = False
+    """rmfp-v: apply the pole weight w to the velocity head's losses too (the paper weights the endpoint head
+    only, Sec. III-B-2)"""
+    ddim_spacing: str = "trailing"
+    """rdp-eps, rdp-x, dp: the DDIM grid, trailing ([99] at 1 NFE, [99, 49] at 2) or leading (Diffusion Policy's
+    diffusers default: [0], [50, 0]); eval.py can change it"""
     seed: int = 0
     """seed of every random draw of the run"""
     out: str | None = None
@@ -116,6 +124,8 @@ def resolve(args):
         prior=task.prior if args.prior is None else args.prior)
     if args.prior not in SPHERE_PRIORS:
         raise ValueError(f"--prior must be one of {', '.join(SPHERE_PRIORS)}, got {args.prior!r}")
+    if args.ddim_spacing not in SPACINGS:
+        raise ValueError(f"--ddim-spacing must be one of {', '.join(SPACINGS)}, got {args.ddim_spacing!r}")
     at_least_one = {"epochs": args.epochs, "batch_size": args.batch_size, "checkpoint_every": args.checkpoint_every,
                     "max_steps": args.max_steps, "threads": args.threads}
     for name, value in at_least_one.items():
@@ -246,9 +256,12 @@ def main(argv=None):
 
     normalizer = Normalizer.fit(obs)
     obs, chunks = select(normalizer(obs), device=device), chunks.to(device)
-    means = sphere_means(A, chunks.cpu())
+    # A window starts at every step of every demonstration, so the first actions of the windows are the demonstrated
+    # actions, each once (the whole windows repeat an episode's last action up to Tp times in their padding).
+    means = sphere_means(A, chunks[:, 0].cpu())
     prior = make_prior(A, sphere=args.prior, scale=args.prior_scale, means=means)
-    method = make_method(args.method, M, args.lambda_anchor, args.lambda_semi, means)
+    method = make_method(args.method, M, args.lambda_anchor, args.lambda_semi, means, args.weight_velocity,
+                         args.ddim_spacing)
     net_spec = {"action_dim": action_dim, "obs_dim": state_obs.shape[-1], "obs_horizon": state_obs.shape[1],
                 "n_times": method.n_times, **dataclasses.asdict(args.net)}
     if isinstance(obs, dict):  # camera frames (N, To, H, W, 3) -> one ResNet-18 per camera

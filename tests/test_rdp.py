@@ -25,6 +25,13 @@ def test_schedule_and_levels():
     assert rdp.sampling_levels(100) == list(range(99, -1, -1))
     with pytest.raises(ValueError, match="nfe"):
         rdp.sampling_levels(0)
+    # "leading": diffusers' DDIMScheduler.set_timesteps (timestep_spacing "leading", steps_offset 0), written out
+    for nfe in (1, 2, 3, 5, 7, 10, 100):
+        step_ratio = 100 // nfe
+        assert rdp.sampling_levels(nfe, spacing="leading") == [j * step_ratio for j in range(nfe)][::-1]
+    assert rdp.sampling_levels(1, spacing="leading") == [0] and rdp.sampling_levels(2, spacing="leading") == [50, 0]
+    with pytest.raises(ValueError, match="spacing"):
+        rdp.DP(Euclidean(2), spacing="linspace")
 
 
 CENTRE = Sphere(3).proj(torch.tensor([0.3, -0.5, 0.2, 0.8], dtype=F64))
@@ -168,12 +175,13 @@ def test_euclidean_reductions():
     torch.manual_seed(4)
     M = Power(Euclidean(3), 8)
     net = ConditionalUnet1D(3, 0, 1, down_dims=(8, 16), time_embed_dim=8, n_groups=4).double()
-    rdp_eps, dp = rdp.RDP(M, "eps"), rdp.DP(M)
     a0 = torch.randn(6, 8, 3, dtype=F64)
-    for nfe in (1, 2, 5, 10):
-        reference = textbook_ddim(net, a0, rdp.sampling_levels(nfe), rdp_eps.abar)
-        torch.testing.assert_close(rdp_eps.sample(net, a0, None, nfe), reference, rtol=1e-9, atol=1e-9)
-        torch.testing.assert_close(dp.sample(net, a0, None, nfe), reference, rtol=1e-9, atol=1e-9)
+    for spacing in rdp.SPACINGS:
+        rdp_eps, dp = rdp.RDP(M, "eps", spacing=spacing), rdp.DP(M, spacing)
+        for nfe in (1, 2, 5, 10):
+            reference = textbook_ddim(net, a0, rdp.sampling_levels(nfe, spacing=spacing), rdp_eps.abar)
+            torch.testing.assert_close(rdp_eps.sample(net, a0, None, nfe), reference, rtol=1e-9, atol=1e-9)
+            torch.testing.assert_close(dp.sample(net, a0, None, nfe), reference, rtol=1e-9, atol=1e-9)
     a1 = torch.randn(6, 8, 3, dtype=F64)
     draws = dp.draw(a1.shape, F64)
     torch.testing.assert_close(rdp_eps.loss(net, None, a1, None, draws)[0], dp.loss(net, None, a1, None, draws)[0])

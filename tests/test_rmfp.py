@@ -110,6 +110,28 @@ def test_pole_weight():
     torch.testing.assert_close(rmfp.pole_weight(tau, eps=0.5), torch.tensor([1.0, 1.0, 0.2, 0.1, 0.02, 0.0], dtype=F64))
 
 
+def test_pole_weight_only_on_the_endpoint_head():
+    # Sec. III-B-2: the endpoint head divides by 1 - s and needs w; the velocity head does not (unless asked)
+    s = torch.tensor([0.5, 0.95, 1.0], dtype=F64)
+    assert rmfp.RMFP(Sphere(2), head="v").weight(s) is None
+    torch.testing.assert_close(rmfp.RMFP(Sphere(2), head="x1").weight(s), rmfp.pole_weight(s))
+    torch.testing.assert_close(rmfp.RMFP(Sphere(2), head="v", weight_velocity=True).weight(s), rmfp.pole_weight(s))
+    # in the loss: an anchor near the data (s = 0.99, w = 0.1) keeps its full residual on the velocity head
+    M = Power(Euclidean(1), 1)
+    a0, a1 = torch.zeros(1, 1, 1, dtype=F64), torch.ones(1, 1, 1, dtype=F64)
+
+    class Zero(torch.nn.Module):
+        def forward(self, a, times, cond):
+            return torch.zeros_like(a)
+
+    draws = {"s_anchor": torch.tensor([0.99], dtype=F64), "s": torch.zeros(1, dtype=F64),
+             "r": torch.full((1,), 0.5, dtype=F64), "t": torch.ones(1, dtype=F64)}
+    _, plain = rmfp.RMFP(M, head="v").loss(Zero(), a0, a1, None, draws)
+    _, weighted = rmfp.RMFP(M, head="v", weight_velocity=True).loss(Zero(), a0, a1, None, draws)
+    torch.testing.assert_close(plain["anchor"], torch.tensor(1.0, dtype=F64))  # |da_s|^2 = 1
+    torch.testing.assert_close(weighted["anchor"], torch.tensor(0.01, dtype=F64))  # w(0.99)^2 = 0.01
+
+
 class JumpPerturbed(ExactNet):
     """The exact velocity-head net, plus `delta` on the single jump (s, t) only, not on the two legs."""
 
@@ -136,9 +158,10 @@ def test_eq_9_lsemi(flow):
     target = rmfp.bootstrap_target(net, M, "v", a_s, s, r, t, None)
     u_st = rmfp.u_theta(net, M, "v", a_s, s, t, None)
     expected = (rmfp.pole_weight(r) ** 2 * M.inner(a_s, delta, delta)).mean()  # w enters squared
-    torch.testing.assert_close(rmfp.semigroup_loss(M, a_s, u_st, target, r), expected)
+    torch.testing.assert_close(rmfp.semigroup_loss(M, a_s, u_st, target, rmfp.pole_weight(r)), expected)
+    torch.testing.assert_close(rmfp.semigroup_loss(M, a_s, u_st, target), M.inner(a_s, delta, delta).mean())  # no w
     zero_delta = JumpPerturbed(flow, torch.zeros_like(delta), (s, t))
-    assert rmfp.semigroup_loss(M, a_s, rmfp.u_theta(zero_delta, M, "v", a_s, s, t, None), target, r) < 1e-20
+    assert rmfp.semigroup_loss(M, a_s, rmfp.u_theta(zero_delta, M, "v", a_s, s, t, None), target) < 1e-20
 
 
 def test_eq_9_lsemi_vanishes_at_zero_field_while_eq_10_lanchor_does_not():
@@ -163,7 +186,8 @@ def test_eq_10_lanchor():
     a_s, da_s = M.geodesic(a0, a1, as_time(s, a0))
     zero = torch.zeros_like(a_s)
     expected = (rmfp.pole_weight(s) ** 2 * 4 * (math.pi / 2) ** 2).mean()
-    torch.testing.assert_close(rmfp.anchor_loss(M, a_s, zero, da_s, s), expected)
+    torch.testing.assert_close(rmfp.anchor_loss(M, a_s, zero, da_s, rmfp.pole_weight(s)), expected)
+    torch.testing.assert_close(rmfp.anchor_loss(M, a_s, zero, da_s), torch.tensor(4 * (math.pi / 2) ** 2, dtype=F64))
 
     class EndpointIsData(torch.nn.Module):
         def forward(self, a, times, cond):
@@ -171,7 +195,7 @@ def test_eq_10_lanchor():
 
     u = rmfp.u_theta(EndpointIsData(), M, "x1", a_s, s, s, None)
     torch.testing.assert_close(u[:-1], da_s[:-1])
-    assert rmfp.anchor_loss(M, a_s, u, da_s, s) < 1e-20
+    assert rmfp.anchor_loss(M, a_s, u, da_s, rmfp.pole_weight(s)) < 1e-20
 
 
 def test_eq_11_x1():
@@ -234,11 +258,11 @@ def algorithm_1(method, net, a0, a1, cond, draws):
     # anchor term
     a_anchor, da_anchor = M.geodesic(a0, a1, as_time(s_anchor, a0))
     u_anchor = rmfp.u_theta(net, M, head, a_anchor, s_anchor, s_anchor, cond)
-    anchor = rmfp.anchor_loss(M, a_anchor, u_anchor, da_anchor, s_anchor, method.eps)
+    anchor = rmfp.anchor_loss(M, a_anchor, u_anchor, da_anchor, method.weight(s_anchor))
     # semigroup term: two frozen legs, then the single jump that carries the gradient
     a_s, _ = M.geodesic(a0, a1, as_time(s, a0))
     target = rmfp.bootstrap_target(net, M, head, a_s, s, r, t, cond)
-    semi = rmfp.semigroup_loss(M, a_s, rmfp.u_theta(net, M, head, a_s, s, t, cond), target, r, method.eps)
+    semi = rmfp.semigroup_loss(M, a_s, rmfp.u_theta(net, M, head, a_s, s, t, cond), target, method.weight(r))
     return rmfp.total_loss(anchor, semi, method.lambda_anchor, method.lambda_semi), {"anchor": anchor, "semi": semi}
 
 
@@ -267,14 +291,15 @@ def test_algorithm_1(head):
     cond = net.net.encode(obs)
     target = rmfp.bootstrap_target(frozen, M, head, a_s, s, r, t, frozen.encode(obs))
     a_anc, da_anc = M.geodesic(a0, a1, as_time(s_anchor, a0))
-    anchor = rmfp.anchor_loss(M, a_anc, rmfp.u_theta(net.net, M, head, a_anc, s_anchor, s_anchor, cond), da_anc, s_anchor)
-    semi = rmfp.semigroup_loss(M, a_s, rmfp.u_theta(net.net, M, head, a_s, s, t, cond), target, r)
+    anchor = rmfp.anchor_loss(M, a_anc, rmfp.u_theta(net.net, M, head, a_anc, s_anchor, s_anchor, cond), da_anc,
+                             method.weight(s_anchor))
+    semi = rmfp.semigroup_loss(M, a_s, rmfp.u_theta(net.net, M, head, a_s, s, t, cond), target, method.weight(r))
     oracle = torch.autograd.grad(anchor + 5.0 * semi, list(net.net.parameters()), retain_graph=True)
     for g, o in zip(grads, oracle):
         torch.testing.assert_close(g, o)
     # and gradients through the legs would have changed it
     leaky = rmfp.bootstrap_target.__wrapped__(net.net, M, head, a_s, s, r, t, cond)
-    semi_leaky = rmfp.semigroup_loss(M, a_s, rmfp.u_theta(net.net, M, head, a_s, s, t, cond), leaky, r)
+    semi_leaky = rmfp.semigroup_loss(M, a_s, rmfp.u_theta(net.net, M, head, a_s, s, t, cond), leaky, method.weight(r))
     leaky_grads = torch.autograd.grad(anchor + 5.0 * semi_leaky, list(net.net.parameters()))
     assert max((g - lg).abs().max() for g, lg in zip(grads, leaky_grads)) > 1e-6
 

@@ -12,10 +12,13 @@ import numpy as np
 import pytest
 import torch
 
+import checkpoint
 import cli
 import policy
 import train
 from conftest import ROOT, TINY, run
+from envs import lasa
+from manifolds import Sphere, frechet_mean
 
 LASA = ["--task", "lasa", "--data", "CShape", *TINY]
 
@@ -29,6 +32,14 @@ def test_train_then_eval_produce_checkpoint_json_and_png(tmp_path):
     state = policy.load_checkpoint(ckpt)
     assert state["step"] == 6 and state["config"]["method"] == "rmfp-v" and state["manifold"] == "Sphere(2)"
     assert state["config"]["lambda_semi"] == 5.0  # the paper's weight of L_semi on spherical LASA
+    # the prior's centre: the Frechet mean of the demonstrated actions, each once, not of the padded windows (4 deg
+    # away on CShape); and the velocity head without the pole weight (Sec. III-B-2)
+    demos = lasa.load_demos("CShape")
+    actions = torch.as_tensor(np.concatenate([demos[:, 1:], demos[:, -1:]], 1).reshape(-1, 3), dtype=torch.float32)
+    windows = torch.as_tensor(lasa.windows(demos)[1].reshape(-1, 3), dtype=torch.float32)
+    centre, sphere = torch.as_tensor(state["prior"]["means"][0]), Sphere(2)
+    assert sphere.dist(centre, frechet_mean(sphere, actions)) < 1e-3 < 0.05 < sphere.dist(centre, frechet_mean(sphere, windows))
+    assert state["config"]["weight_velocity"] is False and not policy.Policy.from_pretrained(ckpt).method.weighted
     out = run("eval.py", "--ckpt", str(ckpt), "--nfe", "1", "2", "--json", str(tmp_path / "s.json"),
               "--figure", str(tmp_path / "f.png")).stdout
     assert "RMF-v" in out and "NFE 2" in out
@@ -76,6 +87,15 @@ def test_resume_accepts_a_checkpoint_older_than_an_option_only_at_its_default(tm
     result = run("train.py", *args, "--prior-scale", "2", "--max-steps", "6", "--out", str(tmp_path), "--resume",
                  check=False)
     assert result.returncode and "prior_scale" in result.stderr
+
+
+def test_a_config_older_than_an_option_gets_the_value_its_run_was_trained_with():
+    today = {"task": "lasa", "data": "WShape", "obs": "state", "holdout": 0, "method": "rmfp-v"}
+    assert checkpoint.upgrade_config(today) == {**today, "weight_velocity": True, "ddim_spacing": "trailing"}
+    newer = {**today, "weight_velocity": False, "ddim_spacing": "leading"}
+    assert checkpoint.upgrade_config(newer) == newer
+    former = checkpoint.upgrade_config({"task": "lasa", "shape": "CShape", "method": "rmfp-v"})
+    assert former["data"] == "CShape" and former["weight_velocity"] is True
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
@@ -184,6 +204,11 @@ def test_diffusion_methods_train_and_evaluate_by_name(tmp_path, method):
     state = policy.load_checkpoint(ckpt)
     chunk = policy.policy_from_checkpoint(state)(np.zeros((3, 2, 3)) + [0.0, 0.0, 1.0], nfe=2)
     assert np.abs(np.linalg.norm(chunk, axis=-1) - 1).max() < 1e-5  # on S^2 (DP's by projection)
+    # the stock DDIM grid of Diffusion Policy, chosen at evaluation: other levels, other scores, kept apart
+    leading = evaluate.main(["--ckpt", str(ckpt), "--nfe", "1", "--threads", "1", "--ddim-spacing", "leading"])
+    assert leading[0]["dtw"] != results[0]["dtw"]
+    record = json.loads(ckpt.with_name("eval.json").read_text())
+    assert record["ddim_spacing"] == "leading" and [r["nfe"] for r in record["results"]] == [1]
 
 
 @pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
