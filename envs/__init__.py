@@ -70,8 +70,9 @@ class Task:
     """the names --data accepts where it names a data set (LASA's shapes); None where it is a file or folder"""
     lambda_semi: float = 1.0
     """the weight of L_semi in Eq. (12) (Sec. III-C: 5 on spherical LASA, 1 elsewhere)"""
-    prior: str = "hemi"
-    """the prior on spherical factors: hemi, uni or wrapped (manifolds.make_prior)"""
+    prior: str = "wrapped"
+    """the prior on spherical factors: wrapped, hemi or uni (manifolds.make_prior); the paper's default (Sec.
+    III-C) is the wrapped Gaussian at the Frechet mean of the demonstrated actions"""
     expert: str = ""
     """the module that records the default demonstrations when they are missing ('' for none)"""
     holdout: bool = False

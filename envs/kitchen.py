@@ -262,4 +262,4 @@ def table(name, results):
 
 TASKS = {"kitchen": envs.Task(
     "kitchen", ACTION_MANIFOLD, To, Tp, Ta, EPOCHS, data=DEFAULT_DATA, obs_kinds=("state",), windows=training_data,
-    evaluate=evaluate, table=table, expert="envs.kitchen_expert")}
+    evaluate=evaluate, table=table, prior="hemi", expert="envs.kitchen_expert")}  # Table III's -uni and -hemi rows

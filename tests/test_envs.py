@@ -17,6 +17,8 @@ def test_windows_pad_within_each_episode():
     np.testing.assert_array_equal(o[:, :, 0], [[0, 0], [0, 1], [1, 2], [3, 3], [3, 4], [4, 5], [5, 6]])
     np.testing.assert_array_equal(a[:, :, 0], [[0, 10, 20], [10, 20, 20], [20, 20, 20], [30, 40, 50],
                                                [40, 50, 60], [50, 60, 60], [60, 60, 60]])
+    # the windows' first actions are the demonstrated actions, each once (train.py centres the prior on them)
+    np.testing.assert_array_equal(a[:, 0, 0], obs[:, 0] * 10)
     frames = np.arange(7 * 4).reshape(7, 2, 2)  # a dict of observations is windowed key by key
     views, chunks = envs.windows({"state": obs, "image": frames}, obs * 10, np.array([3, 7]), 2, 3)
     np.testing.assert_array_equal(views["state"], o)
@@ -51,6 +53,14 @@ def test_a_missing_default_is_recorded_by_the_tasks_expert_and_only_the_default(
     assert calls == [("t", task.options())]
     assert task.training_data(task.options(data=str(tmp_path / "other.npz"))) == str(tmp_path / "other.npz")
     assert len(calls) == 1  # a file the user names is never generated
+
+
+def test_each_task_takes_the_papers_prior():
+    # Sec. III-C: "unless stated otherwise" the wrapped Gaussian; Sec. IV: the hemisphere on LASA, and Kitchen's
+    # table rows are -uni and -hemi only
+    stated = {"lasa": "hemi", "kitchen": "hemi"}
+    for name in ("lasa", "pusht", "kitchen", "yam", "toolhang", "transport", "lerobot"):
+        assert envs.load(name).prior == stated.get(name, "wrapped"), name
 
 
 def test_nfe_table_layout():

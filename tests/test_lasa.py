@@ -51,10 +51,13 @@ def test_projection_lands_on_the_sphere_and_round_trips():
 
 
 def test_shapes_and_the_multimodal_l():
-    multi = lasa.load_demos(lasa.MULTIMODAL)
-    assert multi.shape == (14, 200, 3)
-    # LShape and its mirror image in x: the second seven are the first seven with x negated
-    np.testing.assert_allclose(multi[7:], multi[:7] * np.array([-1.0, 1.0, 1.0]), atol=1e-15)
+    # M = 7 as the paper's: LShape's first four demonstrations and the mirror images in x of its last three
+    lshape, multi = lasa.planar_demos("LShape"), lasa.planar_demos(lasa.MULTIMODAL)
+    assert multi.shape == (7, 1000, 2) and lasa.load_demos(lasa.MULTIMODAL).shape == (7, 200, 3)
+    np.testing.assert_array_equal(multi[:4], lshape[:4])
+    np.testing.assert_array_equal(multi[4:], lshape[4:] * np.array([-1.0, 1.0]))
+    # two modes: the starts lie on opposite sides of the common end point
+    assert multi[:4, 0, 0].max() < 0 < multi[4:, 0, 0].min() and np.abs(multi[:, -1]).max() < 1.0
     assert set(lasa.BENCHMARK) <= set(lasa.SHAPES) | {lasa.MULTIMODAL} and len(lasa.BENCHMARK) == 10
     assert all(lasa.load_demos(shape).shape == (7, 200, 3) for shape in ("heee", "Multi_Models_4", "Zshape"))
     with pytest.raises(ValueError, match="unknown LASA shape 'Wshape'.*WShape"):
