@@ -17,7 +17,8 @@ Every manifold provides, in closed form:
 
 `tau` is a float or a tensor that broadcasts against x0[..., :1]; `as_time` reshapes a batch of times.
 Values and gradients stay finite for coincident, nearby and antipodal points and for zero tangent
-vectors. At the cut locus (y = -x on a sphere) Log is not unique; we return one vector of length pi.
+vectors. At the cut locus (y = -x on a sphere) Log is not unique; we return one tangent vector of
+length pi.
 
 Priors (Sec. III-C): `StandardGaussian` on Euclidean factors, `WrappedGaussian`, `UniformSphere` and
 `UniformHemisphere` on spherical ones, `ProductPrior` to combine them and `make_prior` to build the
@@ -59,6 +60,15 @@ def _sin_over(x):
     safe = torch.where(small, torch.ones_like(x), x)
     x2 = x * x
     return torch.where(small, 1 - x2 / 6 * (1 - x2 / 20), torch.sin(safe) / safe)
+
+
+def _angle_over_sin(theta, sin):
+    """theta / sin, where sin = sin(theta) >= 0 is computed separately (it is more precise near pi); 1 at 0."""
+    if not (theta.requires_grad or sin.requires_grad):  # theta = 0 wherever sin = 0 off the cut locus
+        return theta / sin.clamp_min(torch.finfo(sin.dtype).tiny)
+    small = theta < _SMALL_ANGLE
+    t2 = theta * theta
+    return torch.where(small, 1 + t2 / 6 + 7 * t2 * t2 / 360, theta / torch.where(small, 1, sin))
 
 
 class Manifold:
@@ -134,19 +144,24 @@ class Sphere(Manifold):
         return self.proj(torch.cos(theta) * x + _sin_over(theta) * v)
 
     def log(self, x, y):
-        u = self.proj_tangent(x, y)  # points from x towards y, length sin(theta)
-        theta = self.dist(x, y).unsqueeze(-1)
-        eps = torch.finfo(u.dtype).eps
-        # At the cut locus y = -x every direction is a geodesic and u ~ 0 has none: take the tangent
-        # direction of the coordinate axis least aligned with x, so that Exp_x(Log_x(y)) = y still holds.
-        cut = (_norm(u, keepdim=True) <= eps) & (theta > 1)
-        axis = torch.nn.functional.one_hot(x.abs().argmin(-1), x.shape[-1]).to(x.dtype)
-        u = torch.where(cut, self.proj_tangent(x, axis), u)
-        small = theta < _SMALL_ANGLE
-        t2 = theta * theta
-        # theta / |u| = theta / sin(theta) off the cut locus
-        ratio = torch.where(small, 1 + t2 / 6 + 7 * t2 * t2 / 360, theta / _norm(u, keepdim=True).clamp_min(eps))
-        return ratio * u
+        # u = Pi_x(y) = Pi_x(y - c x) for any c: with c = sign <x, y>, y - c x is an exact difference near x and
+        # near -x alike, so that u, of length sin(theta), has full relative precision at every angle.
+        cos = (x * y).sum(-1, keepdim=True)
+        w = y - torch.sign(cos) * x
+        u = w - (x * w).sum(-1, keepdim=True) * x
+        sin = _norm(u, keepdim=True)
+        theta = torch.atan2(sin, cos)
+        # At the cut locus (y = -x up to rounding) u is rounding noise, possibly along x, and every direction is a
+        # geodesic: we take that of the first axis, or of the second where x is near the first. Checking first
+        # saves a third of Log's time on a CPU; on a GPU the check would wait for the device.
+        cut = (sin <= torch.finfo(x.dtype).eps) & (cos < 0)
+        if x.device.type != "cpu" or cut.any():
+            near_first = x[..., :1].abs() > 0.7  # then |x_1| < 0.72: the second axis is 44 degrees or more from x
+            x_axis = torch.where(near_first, x[..., 1:2], x[..., :1])  # <x, axis>; |Pi_x(axis)|^2 = 1 - x_axis^2
+            eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
+            u = torch.where(cut, torch.where(near_first, eye[1], eye[0]) - x_axis * x, u)
+            sin = torch.where(cut, _sqrt(1 - x_axis * x_axis), sin)
+        return _angle_over_sin(theta, sin) * u
 
     def geodesic(self, x0, x1, tau):
         v = self.log(x0, x1)

@@ -1,6 +1,7 @@
 """manifolds.py against closed forms, identities and finite differences (Sec. III-A-1, III-C)."""
 import math
 
+import mpmath
 import pytest
 import torch
 from analytic import random_point, random_tangent
@@ -281,3 +282,78 @@ def test_parallel_transport(manifold):
     torch.testing.assert_close(manifold.proj_tangent(y, tu), tu)
     torch.testing.assert_close(manifold.inner(y, tu, tw), manifold.inner(x, u, w))
     torch.testing.assert_close(manifold.transport(y, x, tu), u)
+
+
+# High-precision references (mpmath comes with torch, through sympy). The float inputs are taken as exact and
+# normalised at 40 digits, so that the reference is the map at the points the floats stand for.
+mpmath.mp.dps = 40
+
+
+def mp_unit(a):
+    a = [mpmath.mpf(float(c)) for c in a]
+    n = mpmath.sqrt(mpmath.fsum(c * c for c in a))
+    return [c / n for c in a]
+
+
+def mp_dot(a, b):
+    return mpmath.fsum(p * q for p, q in zip(a, b))
+
+
+def mp_log(x, y):
+    x, y = mp_unit(x), mp_unit(y)
+    cos = mp_dot(x, y)
+    u = [b - cos * a for a, b in zip(x, y)]
+    sin = mpmath.sqrt(mp_dot(u, u))
+    return [mpmath.atan2(sin, cos) / sin * c for c in u]
+
+
+def max_relative_error(got, references):
+    ref = torch.tensor([[float(c) for c in r] for r in references], dtype=torch.float64)
+    return ((got.double() - ref).norm(dim=-1) / ref.norm(dim=-1)).max().item()
+
+
+def unit_tangents(x, gen):
+    """A unit tangent vector at each of the points x (float64)."""
+    v = random_tangent(Sphere(x.shape[-1] - 1), x, generator=gen)
+    return v / v.norm(dim=-1, keepdim=True)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("n", [2, 3])
+def test_log_is_tangent_at_and_near_the_cut_locus(n, dtype):
+    """Issue 18 item 5: Log_x(y) for y = -x (up to rounding) is a tangent vector of length pi, whatever |x| is in
+    the last bit; before, it pointed along x for 21% of exactly antipodal pairs (float32 and float64)."""
+    sphere, gen = Sphere(n), torch.Generator().manual_seed(11)
+    x64 = random_point(sphere, (500,), generator=gen)
+    axes = torch.eye(n + 1, dtype=torch.float64)  # the fallback's two axes, and points where the choice switches
+    x64 = torch.cat([x64, axes, -axes, sphere.proj(torch.ones(n + 1, dtype=torch.float64)).expand(1, n + 1),
+                     sphere.proj(torch.tensor([0.7, 0.71, 0.05, 0.0][:n + 1], dtype=torch.float64)).expand(1, n + 1)])
+    x = x64.to(dtype)
+    eps = torch.finfo(dtype).eps
+    v = unit_tangents(x64, gen)
+    exact = {"-x": -x, "proj(-x)": sphere.proj(-x), "-x one ulp off": torch.nextafter(-x, torch.zeros_like(x))}
+    near = {f"pi - {d:g}": (math.cos(math.pi - d) * x64 + math.sin(math.pi - d) * v).to(dtype)
+            for d in (1e-2, 1e-4, 1e-6, 1e-8, 1e-12)}
+    for case, y in {**exact, **near}.items():
+        log = sphere.log(x, y)
+        assert (x * log).sum(-1).abs().max() < 1e-6, case
+        torch.testing.assert_close(log.norm(dim=-1), sphere.dist(x, y), rtol=4 * eps, atol=0, msg=case)
+        torch.testing.assert_close(sphere.exp(x, log), y, rtol=0, atol=8 * eps if case in exact else 1e-3)
+    # the geodesic to the antipode: its midpoint is pi/2 from both ends (before, it was one of the ends)
+    for x0 in (x, sphere.proj(torch.tensor([1.0, 0.0, 2.0, 1.0][:n + 1], dtype=dtype))):
+        mid = sphere.geodesic(x0, -x0, 0.5)[0]
+        for end in (x0, -x0):
+            torch.testing.assert_close(sphere.dist(end, mid), torch.full_like(mid[..., 0], math.pi / 2))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_log_relative_error_at_short_distances(dtype):
+    """Issue 18 item 6: Log_x(y) to a few eps of relative error at any angle (float32 before: 1.3e-4 at 1e-3 rad,
+    0.16 at 1e-6 rad), and Log_x(x) = 0 exactly (before: 1.5e-7)."""
+    sphere, gen, eps = Sphere(3), torch.Generator().manual_seed(12), torch.finfo(dtype).eps
+    x64 = random_point(sphere, (50,), generator=gen)
+    v, x = unit_tangents(x64, gen), x64.to(dtype)
+    for theta in (1e-3, 1e-4, 1e-5, 1e-6):
+        y = (math.cos(theta) * x64 + math.sin(theta) * v).to(dtype)
+        assert max_relative_error(sphere.log(x, y), map(mp_log, x, y)) < 8 * eps, theta
+    assert (sphere.log(x, x) == 0).all()
