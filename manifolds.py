@@ -16,8 +16,8 @@ Every manifold provides, in closed form:
     transport(x, y, v)       parallel transport of v in T_xM to T_yM along the geodesic from x to y
 
 `tau` is a float or a tensor that broadcasts against x0[..., :1]; `as_time` reshapes a batch of times.
-Values and gradients stay finite for coincident, nearby and antipodal points and for zero tangent
-vectors. At the cut locus (y = -x on a sphere) Log is not unique; we return one tangent vector of
+Values and gradients stay finite for coincident, nearby and antipodal points, for zero tangent vectors
+and for proj(0). At the cut locus (y = -x on a sphere) Log is not unique; we return one tangent vector of
 length pi.
 
 Priors (Sec. III-C): `StandardGaussian` on Euclidean factors, `WrappedGaussian`, `UniformSphere` and
@@ -50,6 +50,14 @@ def _sqrt(sq):
 def _norm(v, keepdim=False):
     """Euclidean norm over the last axis, with gradient 0 at v = 0."""
     return _sqrt((v * v).sum(-1, keepdim=keepdim))
+
+
+def _unit(v, fallback):
+    """v / |v| over the last axis, or `fallback` where |v| < sqrt(tiny): there |v|^2 underflows and the gradient,
+    of size 1 / |v|, nears overflow. Gradient 0 there (double where: no 0/0 in the backward pass)."""
+    n = _norm(v, keepdim=True)
+    usable = n > torch.finfo(v.dtype).tiny ** 0.5
+    return torch.where(usable, v / torch.where(usable, n, 1), fallback)
 
 
 def _sin_over(x):
@@ -127,7 +135,7 @@ class Sphere(Manifold):
         return f"Sphere({self.dim})"
 
     def proj(self, x):
-        return x / _norm(x, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny)
+        return _unit(x, torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)[0])  # x ~ 0: the first axis
 
     def proj_tangent(self, x, v):
         return v - (x * v).sum(-1, keepdim=True) * x
@@ -141,7 +149,8 @@ class Sphere(Manifold):
 
     def exp(self, x, v):
         theta = _norm(v, keepdim=True)
-        return self.proj(torch.cos(theta) * x + _sin_over(theta) * v)
+        z = torch.cos(theta) * x + _sin_over(theta) * v
+        return z / _norm(z, keepdim=True)  # |z| = 1 up to rounding; dividing keeps repeated steps on the sphere
 
     def log(self, x, y):
         # u = Pi_x(y) = Pi_x(y - c x) for any c: with c = sign <x, y>, y - c x is an exact difference near x and

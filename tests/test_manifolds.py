@@ -357,3 +357,24 @@ def test_log_relative_error_at_short_distances(dtype):
         y = (math.cos(theta) * x64 + math.sin(theta) * v).to(dtype)
         assert max_relative_error(sphere.log(x, y), map(mp_log, x, y)) < 8 * eps, theta
     assert (sphere.log(x, x) == 0).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_proj_of_tiny_vectors_and_its_gradient_at_zero(dtype):
+    """Issue 18 item 8: proj(1e-25 v) is a unit vector (float32 before: of norm 2e13), proj is scale-invariant
+    above sqrt(tiny), and the gradient of |Log_a(proj(h))|^2 is 0 at h = 0 (before: inf) and (I - z z^T) / |h|
+    times the gradient at z = proj(h) elsewhere."""
+    sphere, gen = Sphere(3), torch.Generator().manual_seed(14)
+    v, a = torch.randn(8, 4, dtype=dtype, generator=gen), random_point(sphere, (8,), dtype, gen)
+    torch.testing.assert_close(sphere.proj(1e-25 * v).norm(dim=-1), torch.ones(8, dtype=dtype))
+    torch.testing.assert_close(sphere.proj(1e-10 * v), sphere.proj(v))
+
+    def loss(y):
+        return (sphere.log(a, y) ** 2).sum()
+    h = torch.zeros(8, 4, dtype=dtype, requires_grad=True)
+    assert (torch.autograd.grad(loss(sphere.proj(h)), h)[0] == 0).all()
+    h = (1e-10 * v).requires_grad_()
+    z = sphere.proj(h).detach().requires_grad_()
+    outer = torch.autograd.grad(loss(z), z)[0]
+    expected = (outer - (outer * z).sum(-1, keepdim=True) * z) / h.detach().norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(torch.autograd.grad(loss(sphere.proj(h)), h)[0], expected)
