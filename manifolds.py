@@ -180,9 +180,12 @@ class Sphere(Manifold):
         return point, velocity
 
     def transport(self, x, y, v):
-        # along the minimal geodesic from x to y; undefined for y = -x, where 1 + <x, y> = 0
-        denominator = (1 + (x * y).sum(-1, keepdim=True)).clamp_min(torch.finfo(v.dtype).eps)
-        return v - (y * v).sum(-1, keepdim=True) / denominator * (x + y)
+        # Along the minimal geodesic from x to y: the reflection of v across the hyperplane normal to s = x + y,
+        # which is v - <y, v> / (1 + <x, y>) s for v in T_xM, but with 1 + <x, y> = |s|^2 / 2 it does not cancel
+        # near y = -x. Where |x| != |y| in the last bit the reflection tilts the result out of T_yM by about
+        # eps / |s|, which Pi_{T_yM} takes away. Undefined at y = -x (s = 0), where the result is Pi_{T_yM}(v).
+        s = _unit(x + y, 0)
+        return self.proj_tangent(y, v - 2 * (s * v).sum(-1, keepdim=True) * s)
 
 
 class Product(Manifold):

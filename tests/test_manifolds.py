@@ -307,6 +307,15 @@ def mp_log(x, y):
     return [mpmath.atan2(sin, cos) / sin * c for c in u]
 
 
+def mp_transport(x, y, v):
+    """Parallel transport of Pi_x(v) from x to y: v - <y, v> / (1 + <x, y>) (x + y)."""
+    x, y, v = mp_unit(x), mp_unit(y), [mpmath.mpf(float(c)) for c in v]
+    radial = mp_dot(x, v)
+    v = [b - radial * a for a, b in zip(x, v)]
+    k = mp_dot(y, v) / (1 + mp_dot(x, y))
+    return [c - k * (a + b) for c, a, b in zip(v, x, y)]
+
+
 def max_relative_error(got, references):
     ref = torch.tensor([[float(c) for c in r] for r in references], dtype=torch.float64)
     return ((got.double() - ref).norm(dim=-1) / ref.norm(dim=-1)).max().item()
@@ -357,6 +366,21 @@ def test_log_relative_error_at_short_distances(dtype):
         y = (math.cos(theta) * x64 + math.sin(theta) * v).to(dtype)
         assert max_relative_error(sphere.log(x, y), map(mp_log, x, y)) < 8 * eps, theta
     assert (sphere.log(x, x) == 0).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_parallel_transport_near_antipodal_points(dtype):
+    """Issue 18 item 7: transport from x to y at pi - delta from x to a few eps, where 1 + <x, y> cancels (float32
+    before: 0.57 at pi - 1e-3); the result is tangent at y."""
+    sphere, gen, eps = Sphere(3), torch.Generator().manual_seed(13), torch.finfo(dtype).eps
+    x64 = random_point(sphere, (50,), generator=gen)
+    d, w = unit_tangents(x64, gen), random_tangent(sphere, x64, generator=gen)
+    x, w = x64.to(dtype), w.to(dtype)
+    for delta in (1e-1, 1e-2, 1e-3, 1e-4):
+        y = (math.cos(math.pi - delta) * x64 + math.sin(math.pi - delta) * d).to(dtype)
+        moved = sphere.transport(x, y, w)
+        assert max_relative_error(moved, map(mp_transport, x, y, w)) < 10 * eps, delta
+        assert ((moved * y).sum(-1).abs() / moved.norm(dim=-1)).max() < 2 * eps
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
