@@ -274,13 +274,17 @@ class Power(Manifold):
         return self.factor.transport(x, y, v)
 
 
-def frechet_mean(manifold, points, steps=200, tol=1e-10):
+def frechet_mean(manifold, points, steps=200, tol=None):
     """argmin_m sum_i dist(m, x_i)^2 over points (N, D), by Riemannian gradient descent.
 
     The step m <- Exp_m(mean_i Log_m(x_i)) is the gradient step of half the mean squared distance
-    with unit step size; on a Euclidean space it lands on the arithmetic mean at once."""
+    with unit step size; on a Euclidean space it lands on the arithmetic mean at once. It stops when that
+    gradient is shorter than tol, by default 8 eps of the points' dtype (times their largest coordinate where
+    that exceeds 1): rounding holds it near eps, so that a fixed 1e-10 would never be reached in float32."""
     if points.dim() != 2 or points.shape[0] == 0:
         raise ValueError(f"frechet_mean expects points shaped (N, D) with N > 0, got {tuple(points.shape)}")
+    if tol is None:
+        tol = 8 * torch.finfo(points.dtype).eps * max(1.0, points.abs().max().item())
     m = points[_norm(points - points.mean(0)).argmin()]  # start at the point nearest the ambient mean
     for _ in range(steps):
         grad = manifold.log(m, points).mean(0)

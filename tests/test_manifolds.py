@@ -402,3 +402,21 @@ def test_proj_of_tiny_vectors_and_its_gradient_at_zero(dtype):
     outer = torch.autograd.grad(loss(z), z)[0]
     expected = (outer - (outer * z).sum(-1, keepdim=True) * z) / h.detach().norm(dim=-1, keepdim=True)
     torch.testing.assert_close(torch.autograd.grad(loss(sphere.proj(h)), h)[0], expected)
+
+
+def test_frechet_mean_float32_stops_at_its_tolerance():
+    """Issue 18 item 9: in float32 the default tolerance is reached, in a few steps; before, the fixed 1e-10 was
+    not, and every call ran all 200 steps."""
+    class CountingSphere(Sphere):
+        steps = 0
+
+        def log(self, x, y):
+            CountingSphere.steps += 1
+            return super().log(x, y)
+    sphere, gen = CountingSphere(3), torch.Generator().manual_seed(15)
+    centre = sphere.proj(torch.tensor([0.2, 0.9, -0.3, 0.1], dtype=torch.float64))
+    points = sphere.exp(centre, random_tangent(sphere, centre.expand(500, 4), 0.4, gen)).float()
+    m = frechet_mean(sphere, points)
+    assert CountingSphere.steps <= 20
+    assert sphere.log(m, points).mean(0).norm() < 8 * torch.finfo(torch.float32).eps
+    assert sphere.dist(m.double(), frechet_mean(Sphere(3), points.double())) < 1e-6
