@@ -85,9 +85,9 @@ def label(arm):
 
 
 def format_rows(rows):
-    lines = [f"{'':<22}" + "".join(f"| NFE {n:<12}" for n in NFES), f"{'':<22}" + "| DTW    Jerk    " * len(NFES)]
+    lines = [f"{'':<26}" + "".join(f"| NFE {n:<12}" for n in NFES), f"{'':<26}" + "| DTW    Jerk    " * len(NFES)]
     for name, row in rows:
-        lines.append(f"{name:<22}" + "".join(f"| {d:<6.3f} {j:<7.0f} " for d, j in row))
+        lines.append(f"{name:<26}" + "".join(f"| {d:<6.3f} {j:<7.0f} " for d, j in row))
     return "\n".join(lines)
 
 
