@@ -23,10 +23,12 @@ Ta = 8 executed. Success: robosuite's own check (Tool Hang: frame in the stand a
 payload in the target bin and trash in the trash bin). Evaluation: 50 episodes from seeds 100000 + i, at most
 700 steps, success if the check holds at any step.
 
-Dataset layout: robomimic's hdf5 (h5py): group `data` with attribute `env_args` (JSON: env_name, type 1,
-env_kwargs that recreate the environment) and `total`; `data/demo_N` with attribute `num_samples` and datasets
-obs/<key>, next_obs/<key>, actions (T, D), rewards (T,), dones (T,), states (T, S) (MuJoCo's flattened state);
-an optional `mask` group. `load_hdf5` reads robomimic's own files (low-dim or image) and ours; `write_hdf5`
+Dataset layout: robomimic's hdf5 (h5py): group `data` with attribute `env_args` (JSON: env_name, env_version
+(robosuite's version), type 1, env_kwargs that recreate the environment) and `total`; `data/demo_N` with
+attributes `num_samples` and `model_file` (the episode's MJCF XML, which robomimic's playback loads before the
+states) and datasets obs/<key>, next_obs/<key>, actions (T, D), rewards (T,), dones (T,), states (T, S) (MuJoCo's
+flattened state); `mask/train` and `mask/valid`, the demo names (byte strings) of robomimic's 90/10 split (its
+split_train_val.py). `load_hdf5` reads robomimic's own files (low-dim or image) and ours; `write_hdf5`
 writes ours atomically (python -m envs.robomimic_expert records the demonstrations; the default --data,
 data/<task>_expert.hdf5, is recorded on first use).
 
@@ -100,8 +102,12 @@ def make_env(task, cameras=False):
 
 
 def env_args(task, cameras=False):
-    """robomimic's `env_args` attribute: what recreates the environment of a dataset."""
-    return {"env_name": ROBOSUITE[task]["env_name"], "type": 1, "env_kwargs": env_kwargs(task, cameras)}
+    """robomimic's `env_args` attribute: what recreates the environment of a dataset, and the robosuite version
+    that recorded it (robomimic warns when it differs from the installed one)."""
+    import robosuite
+
+    return {"env_name": ROBOSUITE[task]["env_name"], "env_version": robosuite.__version__, "type": 1,
+            "env_kwargs": env_kwargs(task, cameras)}
 
 
 class RobomimicEnv:
@@ -132,6 +138,10 @@ class RobomimicEnv:
     def sim_state(self):
         return np.array(self.env.sim.get_state().flatten())
 
+    def model_xml(self):
+        """The MJCF XML of the current episode's scene, as robosuite's data collection stores it (`model_file`)."""
+        return self.env.sim.model.get_xml()
+
     def _observation(self, raw):
         obs = {k: np.asarray(raw["object-state" if k == "object" else k], np.float64) for k in state_keys(self.task)}
         if self.cameras:
@@ -142,13 +152,18 @@ class RobomimicEnv:
         return np.concatenate([obs[k] for k in state_keys(self.task)])
 
 
-def write_hdf5(path, demos, env_arguments, attrs=None):
+def write_hdf5(path, demos, env_arguments, attrs=None, valid_ratio=0.1):
     """Demonstrations in robomimic's layout, atomically. demos: a list of dicts with "obs" {key: (T, ...)},
     "next_obs", "actions" (T, D), "rewards" (T,), "dones" (T,), "states" (T, S), optional "attrs" (stored on the
-    demo); attrs are stored on `data`."""
+    demo; robomimic's playback needs "model_file"); attrs are stored on `data`. mask/valid holds
+    int(valid_ratio * len(demos)) demos drawn with a fixed seed, mask/train the others, as split_train_val.py
+    splits them."""
     import h5py
 
     from atomic import write_atomically
+
+    names = [f"demo_{i}" for i in range(len(demos))]
+    valid = set(np.random.default_rng(0).choice(len(demos), int(valid_ratio * len(demos)), replace=False).tolist())
 
     def write(f):
         with h5py.File(f, "w") as h5:
@@ -157,17 +172,19 @@ def write_hdf5(path, demos, env_arguments, attrs=None):
             data.attrs["total"] = int(sum(len(d["actions"]) for d in demos))
             for name, value in (attrs or {}).items():
                 data.attrs[name] = value
-            for i, demo in enumerate(demos):
-                group = data.create_group(f"demo_{i}")
+            for name, demo in zip(names, demos):
+                group = data.create_group(name)
                 group.attrs["num_samples"] = len(demo["actions"])
-                for name, value in demo.get("attrs", {}).items():
-                    group.attrs[name] = value
+                for key, value in demo.get("attrs", {}).items():
+                    group.attrs[key] = value
                 for part in ("obs", "next_obs"):
                     for key, value in demo[part].items():
                         compression = "gzip" if value.ndim == 4 else None  # camera frames
                         group.create_dataset(f"{part}/{key}", data=value, compression=compression)
                 for key in ("actions", "rewards", "dones", "states"):
                     group.create_dataset(key, data=demo[key])
+            for split, keep in (("train", False), ("valid", True)):
+                h5[f"mask/{split}"] = np.array([n for i, n in enumerate(names) if (i in valid) == keep], dtype="S")
 
     write_atomically(path, write)
 

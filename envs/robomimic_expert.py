@@ -7,11 +7,12 @@ docstring says how they work and what they measure) read the privileged simulato
 waypoints with the environment's own operational-space controller; this file runs them and records.
 
 Demonstrations follow robomimic: at each step the observation before the step, the action, reward, done (1 at
-success) and the flattened MuJoCo state; an episode ends 10 steps after the task first succeeds, or at 700
-steps. Episode e starts from RobomimicEnv.reset(seed + e); a Transport episode draws a small style from its
-seed (the lift height, where the lid goes down, the handover height), so demonstrations of one scene differ (the
-Tool Hang script draws nothing: its scenes differ already). Written atomically
-in robomimic's hdf5 layout, with only the successful episodes unless --keep-failures.
+success) and the flattened MuJoCo state, per episode the scene's MJCF XML (`model_file`, which robomimic's
+playback loads); an episode ends 10 steps after the task first succeeds, or at 700 steps. Episode e starts
+from RobomimicEnv.reset(seed + e); a Transport episode draws a small style from its seed (the lift height, where
+the lid goes down, the handover height), so demonstrations of one scene differ (the Tool Hang script draws
+nothing: its scenes differ already). Written atomically in robomimic's hdf5 layout (with its 90/10 train/valid
+masks), with only the successful episodes unless --keep-failures.
 
 Exports: SCRIPTS, expert_episode, generate, record_default, Args, main.
 """
@@ -31,6 +32,7 @@ def expert_episode(task, seed, cameras=False, max_steps=HORIZON, env=None):
     it succeeded."""
     env = env or RobomimicEnv(task, cameras=cameras)
     obs = env.reset(seed=seed)
+    model_file = env.model_xml()
     arms, scripts = SCRIPTS[task](env, np.random.default_rng(seed))
     keys = state_keys(task) + (camera_keys(task) if cameras else [])
     record = {"obs": [], "next_obs": [], "actions": [], "rewards": [], "dones": [], "states": []}
@@ -56,7 +58,7 @@ def expert_episode(task, seed, cameras=False, max_steps=HORIZON, env=None):
             break
     demo = {name: {k: np.stack([o[k] for o in record[name]]) for k in keys} for name in ("obs", "next_obs")}
     demo.update({k: np.array(record[k]) for k in ("actions", "rewards", "dones", "states")})
-    demo["attrs"] = {"seed": seed, "success": int(first_success is not None)}
+    demo["attrs"] = {"seed": seed, "success": int(first_success is not None), "model_file": model_file}
     return demo, first_success is not None
 
 

@@ -1,6 +1,7 @@
 """envs/robomimic.py and envs/robomimic_expert.py: the tasks' Euclidean action manifolds, the hdf5 loader on robomimic's layout, the robosuite wrapper, the Transport and Tool Hang experts, training
 and rollouts."""
 import json
+import types
 
 import h5py
 import numpy as np
@@ -111,6 +112,87 @@ def test_loader_reads_robomimics_own_layout_and_names_what_is_wrong(tmp_path):
         robomimic.load_hdf5(tmp_path / "missing.hdf5", [])
 
 
+def write_for_robomimic(path, lengths):
+    """Synthetic Transport demos written as the expert writes them: env_args(), a model_file per demo."""
+    demos = synthetic_demos("transport", lengths)
+    for e, demo in enumerate(demos):
+        demo["attrs"] = {"seed": e, "model_file": f"<mujoco model='demo {e}'/>"}
+    robomimic.write_hdf5(path, demos, robomimic.env_args("transport"))
+    return demos
+
+
+def test_written_file_carries_robomimics_env_version_model_files_and_train_valid_masks(tmp_path):
+    """What robomimic's playback_dataset.py and SequenceDataset(filter_by_attribute=...) read, checked with h5py:
+    env_args["env_version"], data/demo_N.attrs["model_file"], mask/train and mask/valid (90/10, byte strings)."""
+    import robosuite
+
+    write_for_robomimic(tmp_path / "a.hdf5", [3] * 20)
+    write_for_robomimic(tmp_path / "b.hdf5", [3] * 20)
+    with h5py.File(tmp_path / "a.hdf5") as h5, h5py.File(tmp_path / "b.hdf5") as again:
+        arguments = json.loads(h5["data"].attrs["env_args"])
+        assert arguments["env_version"] == robosuite.__version__ and arguments["env_name"] == "TwoArmTransport"
+        assert h5["data/demo_7"].attrs["model_file"] == "<mujoco model='demo 7'/>"
+        train, valid = (h5[f"mask/{split}"][:] for split in ("train", "valid"))
+        assert train.dtype.kind == "S" and valid.dtype.kind == "S" and len(train) == 18 and len(valid) == 2
+        assert sorted(train.tolist() + valid.tolist()) == sorted(f"demo_{i}".encode() for i in range(20))
+        np.testing.assert_array_equal(again["mask/valid"][:], valid)  # the same split every time
+    train_episodes = robomimic.load_hdf5(tmp_path / "a.hdf5", ["object"], "train")[1]
+    assert sorted(e["obs"]["object"][0, 0] // 1000 for e in train_episodes) == sorted(
+        int(n[5:]) for n in train.astype(str))
+    write_for_robomimic(tmp_path / "few.hdf5", [3] * 5)  # int(0.1 * 5) = 0 validation demos, as robomimic splits
+    with h5py.File(tmp_path / "few.hdf5") as h5:
+        assert len(h5["mask/train"]) == 5 and len(h5["mask/valid"]) == 0
+
+
+def test_robomimics_sequence_dataset_reads_the_train_mask_and_finds_the_env_version(tmp_path):
+    """robomimic's own reader (pip install --no-deps robomimic: its SequenceDataset and env version check import
+    without the deps it lists) on a file write_hdf5 wrote."""
+    pytest.importorskip("robomimic", reason="robomimic is not installed (pip install --no-deps robomimic)")
+    import robomimic.utils.env_utils as EnvUtils
+    import robosuite
+    import robomimic.utils.log_utils as LogUtils
+    import robomimic.utils.obs_utils as ObsUtils
+    from robomimic.utils.dataset import SequenceDataset
+
+    demos = write_for_robomimic(tmp_path / "demos.hdf5", [4, 5, 6, 7, 8, 9, 10, 11, 12, 13])
+    keys = ["robot0_eef_pos", "object"]
+    ObsUtils.initialize_obs_utils_with_obs_specs({"obs": {"low_dim": keys, "rgb": []}})
+    dataset = SequenceDataset(str(tmp_path / "demos.hdf5"), keys, ("actions", "rewards", "dones"), frame_stack=1,
+                              seq_length=robomimic.Tp, filter_by_attribute="train")
+    with h5py.File(tmp_path / "demos.hdf5") as h5:
+        (valid,) = h5["mask/valid"][:].astype(str)
+    held_out = int(valid[5:])
+    assert dataset.n_demos == 9 and valid not in dataset.demos and len(dataset) == sum(range(4, 14)) - (4 + held_out)
+    first = dataset.demos[0]
+    item = dataset[0]
+    np.testing.assert_allclose(item["actions"][:len(demos[int(first[5:])]["actions"])],
+                               demos[int(first[5:])]["actions"], rtol=1e-6)
+    assert item["obs"]["object"].shape == (robomimic.Tp, OBJECT_DIM["transport"])
+
+    with h5py.File(tmp_path / "demos.hdf5") as h5:
+        env_meta = json.loads(h5["data"].attrs["env_args"])
+    warnings = len(LogUtils.WARNINGS_BUFFER)
+    installed = types.SimpleNamespace(version=robosuite.__version__)  # all check_env_version asks of an env
+    EnvUtils.check_env_version(installed, env_meta)
+    assert len(LogUtils.WARNINGS_BUFFER) == warnings  # neither "No environment version found" nor a mismatch
+    assert EnvUtils.is_robosuite_env(env_meta)
+
+
+def test_robomimics_file_utils_read_the_env_and_shape_metadata(tmp_path):
+    """robomimic.utils.file_utils imports robomimic's algorithms, which need torchvision besides robomimic."""
+    FileUtils = pytest.importorskip("robomimic.utils.file_utils", reason="robomimic's file_utils needs robomimic and "
+                                    "torchvision")
+    import robomimic.utils.obs_utils as ObsUtils
+
+    write_for_robomimic(tmp_path / "demos.hdf5", [4, 5])
+    env_meta = FileUtils.get_env_metadata_from_dataset(str(tmp_path / "demos.hdf5"))
+    assert env_meta == json.loads(json.dumps(robomimic.env_args("transport")))
+    keys = ["robot0_eef_pos", "object"]
+    ObsUtils.initialize_obs_utils_with_obs_specs({"obs": {"low_dim": keys, "rgb": []}})
+    shapes = FileUtils.get_shape_metadata_from_dataset(str(tmp_path / "demos.hdf5"), keys)
+    assert shapes["ac_dim"] == 14 and list(shapes["all_shapes"]["object"]) == [OBJECT_DIM["transport"]]
+
+
 def test_training_data_windows_stay_inside_each_demo(tmp_path):
     path = tmp_path / "demos.hdf5"
     demos = synthetic_demos("transport", [3, 4])
@@ -187,12 +269,24 @@ def test_transport_expert_succeeds_on_seed_0_and_its_states_restore_the_scene(tr
     arguments, (episode,) = robomimic.load_hdf5(tmp_path / "expert.hdf5", robomimic.state_keys("transport"))
     assert arguments["env_name"] == "TwoArmTransport"
     assert arguments["env_kwargs"]["controller_configs"]["body_parts"]["right"]["input_ref_frame"] == "world"
-    # the recorded MuJoCo state of step k puts the payload where the observation of step k saw it
-    sim = transport_env.env.sim
+    # robomimic's playback (EnvRobosuite.reset_to on robosuite >= 1.4) loads the episode's model_file, then a
+    # recorded MuJoCo state: the state of step k puts the payload where the observation of step k saw it
+    with h5py.File(tmp_path / "expert.hdf5") as h5:
+        model_file = h5["data/demo_0"].attrs["model_file"]
+        assert arguments["env_version"] == json.loads(h5["data"].attrs["env_args"])["env_version"]
+    assert model_file.startswith("<mujoco") and model_file == demo["attrs"]["model_file"]
+    suite = transport_env.env
+    suite.reset()
+    suite.reset_from_xml_string(suite.edit_model_xml(model_file))
+    suite.sim.reset()
     for k in (0, n // 2, n - 1):
-        sim.set_state_from_flattened(demo["states"][k])
-        sim.forward()
-        np.testing.assert_allclose(transport_env.env.transport.payload_pos, episode["obs"]["object"][k, :3], atol=1e-4)
+        suite.sim.set_state_from_flattened(demo["states"][k])
+        suite.sim.forward()
+        np.testing.assert_allclose(suite.transport.payload_pos, episode["obs"]["object"][k, :3], atol=1e-4)
+        # robosuite (lite physics) observes after a substep's integration, before its kinematics: up to one
+        # 2 ms substep behind the state, under 2 mm for the hand
+        np.testing.assert_allclose(suite._get_observations(force_update=True)["robot1_eef_pos"],
+                                   episode["obs"]["robot1_eef_pos"][k], atol=2e-3)
 
 
 def test_tool_hang_expert_hangs_the_tool_on_seed_0():
