@@ -5,6 +5,7 @@ import mpmath
 import pytest
 import torch
 from analytic import random_point, random_tangent
+from conftest import run
 
 from manifolds import (Euclidean, Power, Product, Sphere, StandardGaussian, UniformHemisphere, UniformSphere,
                        WrappedGaussian, flip_to_hemisphere, frechet_mean, make_prior, pin_sign)
@@ -420,3 +421,25 @@ def test_frechet_mean_float32_stops_at_its_tolerance():
     assert CountingSphere.steps <= 20
     assert sphere.log(m, points).mean(0).norm() < 8 * torch.finfo(torch.float32).eps
     assert sphere.dist(m.double(), frechet_mean(Sphere(3), points.double())) < 1e-6
+
+
+def test_gradients_match_finite_differences():
+    """Autograd through exp, log, transport and proj (float64), far from, near and almost opposite each other."""
+    sphere, gen = Sphere(3), torch.Generator().manual_seed(16)
+    x = random_point(sphere, (6,), generator=gen)
+    d = unit_tangents(x, gen)
+    for angle in (1.0, 3e-3, math.pi - 1e-3):  # 3e-3 rad: the series of Log's ratio
+        y = math.cos(angle) * x + math.sin(angle) * d
+        w = random_tangent(sphere, x, generator=gen)
+        for f, inputs in ((sphere.log, (x, y)), (sphere.exp, (x, angle * d)), (sphere.transport, (x, y, w)),
+                          (sphere.proj, (2 * y,))):
+            assert torch.autograd.gradcheck(f, tuple(t.clone().requires_grad_() for t in inputs)), (f, angle)
+
+
+def test_speed_benchmark_runs():
+    """python -m benchmarks.manifold_speed, as a user types it, at a tiny size; --baseline times a copy of ours."""
+    out = run("-m", "benchmarks.manifold_speed", "--batch", "4", "--repeats", "3", "--warmup", "1",
+              "--baseline", "manifolds.py").stdout
+    table = {line.split("|")[0].strip(): line.split("|")[1:] for line in out.splitlines() if "|" in line}
+    assert set(table) >= {"Exp", "Log", "Exp(Log)", "Exp(Log/2) fwd+bwd"}
+    assert all(float(table[row][0]) > 0 for row in ("Exp", "Log"))
