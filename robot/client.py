@@ -1,0 +1,233 @@
+"""The policy server's client and its framing; asynchronous chunks for a control loop; a loopback benchmark:
+python -m robot.client --address tcp://127.0.0.1:5555 --clients 1 4 --requests 200.
+
+Framing (ZeroMQ multipart messages; serve.py answers on a ROUTER socket, a client talks through a DEALER):
+    request  frame 0: JSON {"id": int, "obs": {name: {"shape": [...], "dtype": "float32"}, ...}, "seed": int?}
+             frames 1..: the raw bytes (C order, little-endian) of each array, in the order of "obs"
+             {"id": int, "info": true} asks for the policy's description (horizons, cameras, manifold, ...)
+    reply    frame 0: JSON {"id": int, "chunk": {"shape": [B, Tp, D], "dtype": "float64"}}, frame 1: its bytes;
+             or {"id": int, "error": "what was wrong"}, or {"id": int, "info": {...}}
+"obs" holds "state" (B, To, obs_dim) and, for a camera policy, one (B, To, H, W, 3) uint8 entry per camera.
+"seed" makes the server draw a_0 with torch.Generator().manual_seed(seed), so that a reply equals
+Policy(obs, nfe, that generator); without it the server's own generator draws.
+
+AsyncChunks runs a control loop one action per step: it asks for the next chunk `lead` steps before the
+current one runs out, with the observation of that step, and while it waits the current chunk goes on, so
+the arm does not wait on the network or the policy; the new chunk starts at its entry `lead`, the step it
+was asked for plus the steps that passed.
+
+Exports: pack, unpack, ServerError, draw_seed, PolicyClient, AsyncChunks, Args, main.
+"""
+import dataclasses
+import itertools
+import json
+import statistics
+import threading
+import time
+
+import numpy as np
+
+import cli
+
+DTYPES = ("float32", "float64", "uint8")
+
+
+def pack(header, arrays=()):
+    """A multipart message: the JSON header (with each array's shape and dtype under header["obs"] or "chunk")
+    and the arrays' bytes."""
+    return [json.dumps(header).encode()] + [np.ascontiguousarray(a).tobytes() for a in arrays]
+
+
+def unpack(frames):
+    """(header, {name: array}) of a message; ValueError naming what is malformed."""
+    try:
+        header = json.loads(frames[0])
+    except (ValueError, UnicodeDecodeError, IndexError):
+        raise ValueError("the first frame is not a JSON header") from None
+    if not isinstance(header, dict):
+        raise ValueError("the header must be a JSON object")
+    specs = header.get("obs", {"chunk": header["chunk"]} if "chunk" in header else {})
+    if not isinstance(specs, dict):
+        raise ValueError("'obs' must map names to {shape, dtype}")
+    if len(frames) - 1 != len(specs):
+        raise ValueError(f"the header names {len(specs)} arrays, the message carries {len(frames) - 1}")
+    arrays = {}
+    for (name, spec), data in zip(specs.items(), frames[1:]):
+        if not isinstance(spec, dict) or spec.get("dtype") not in DTYPES or not isinstance(spec.get("shape"), list) \
+                or not all(isinstance(n, int) and n >= 0 for n in spec["shape"]):
+            raise ValueError(f"obs[{name!r}] needs a shape (list of sizes) and a dtype of {', '.join(DTYPES)}")
+        dtype = np.dtype(spec["dtype"]).newbyteorder("<")
+        expected = int(np.prod(spec["shape"])) * dtype.itemsize
+        if len(data) != expected:
+            raise ValueError(f"obs[{name!r}]: shape {spec['shape']} of {spec['dtype']} is {expected} bytes, got {len(data)}")
+        arrays[name] = np.frombuffer(data, dtype).reshape(spec["shape"])
+    return header, arrays
+
+
+class ServerError(RuntimeError):
+    """The server's error reply to a request."""
+
+
+def draw_seed(generator):
+    """A seed in [0, 2^31) from a numpy or a torch generator (which then moves on, as a policy's draw moves it)."""
+    if hasattr(generator, "integers"):
+        return int(generator.integers(2 ** 31))
+    import torch
+
+    return int(torch.randint(2 ** 31, (), generator=generator))
+
+
+class PolicyClient:
+    """Requests to a policy server over one DEALER socket: send/receive for asynchronous use, or call it as Policy."""
+
+    def __init__(self, address="tcp://127.0.0.1:5555", timeout=5.0):
+        import zmq
+
+        self.zmq, self.address, self.timeout = zmq, address, timeout
+        self.context = zmq.Context.instance()
+        self.socket = self.context.socket(zmq.DEALER)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.connect(address)
+        self.ids = itertools.count()
+        self.waiting = None  # the id of the request whose reply is awaited
+
+    def send(self, obs, seed=None, nfe=None):
+        """Ask for the chunk of obs ((B, To, obs_dim) array, or {"state": ..., camera: ...}) at `nfe` (None: the
+        server's); returns the request id."""
+        arrays = obs if isinstance(obs, dict) else {"state": obs}
+        arrays = {k: np.asarray(v, np.uint8 if k != "state" else np.float32) for k, v in arrays.items()}
+        header = {"id": next(self.ids), "obs": {k: {"shape": list(v.shape), "dtype": str(v.dtype)}
+                                                for k, v in arrays.items()}}
+        if seed is not None:
+            header["seed"] = int(seed)
+        if nfe is not None:
+            header["nfe"] = int(nfe)
+        self.socket.send_multipart(pack(header, arrays.values()))
+        self.waiting = header["id"]
+        return header["id"]
+
+    def ready(self):
+        """Whether the awaited reply has arrived (without waiting)."""
+        return bool(self.socket.poll(0))
+
+    def receive(self, timeout=None):
+        """The reply to the last request: the chunk (B, Tp, D) float64, or the info dict; ServerError for an error
+        reply, TimeoutError after `timeout` seconds (default: the client's). Replies to earlier requests are dropped."""
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not self.socket.poll(int(1000 * left)):
+                raise TimeoutError(f"no reply from {self.address} within {self.timeout if timeout is None else timeout} s")
+            header, arrays = unpack(self.socket.recv_multipart())
+            if header.get("id") != self.waiting:
+                continue  # a late reply to a request given up on
+            self.waiting = None
+            if "error" in header:
+                raise ServerError(header["error"])
+            return header["info"] if "info" in header else arrays["chunk"]
+
+    def info(self):
+        """The served policy's description: method, nfe, manifold, horizons, obs_dim, cameras, task."""
+        self.waiting = next(self.ids)
+        self.socket.send_multipart(pack({"id": self.waiting, "info": True}))
+        return self.receive()
+
+    def __call__(self, obs, nfe=None, generator=None, seed=None):
+        """As Policy(obs, nfe, generator): send and wait; a generator (numpy or torch) draws each request's seed."""
+        if seed is None and generator is not None:
+            seed = draw_seed(generator)
+        self.send(obs, seed, nfe)
+        return self.receive()
+
+    def close(self):
+        self.socket.close(0)
+
+
+class AsyncChunks:
+    """One action per control step from chunks asked for `lead` steps before the current chunk runs out.
+
+    act(obs) -> action (D,) with obs the current observation stack (batch 1). `execute(chunk) -> chunk` (for
+    example a blending.ChunkExecutor's blend) may post-process each chunk; waits counts the switches at which
+    the next chunk had not arrived yet (the loop then waits for it)."""
+
+    def __init__(self, client, action_horizon, lead=1):
+        if not 1 <= lead <= action_horizon:
+            raise ValueError(f"lead must be between 1 and Ta = {action_horizon}, got {lead}")
+        self.client, self.Ta, self.lead = client, action_horizon, lead
+        self.chunk, self.index, self.start, self.pending, self.waits, self.switches = None, 0, 0, False, 0, 0
+
+    def act(self, obs):
+        if self.chunk is None:
+            self.chunk, self.index, self.start = self.client(obs)[0], 0, 0
+        executed = self.index - self.start  # steps of the current chunk done
+        if executed == self.Ta - self.lead and not self.pending:
+            self.client.send(obs)
+            self.pending = True
+        if executed == self.Ta:
+            self.switches += 1
+            self.waits += not self.client.ready()
+            self.chunk, self.index, self.start, self.pending = self.client.receive()[0], self.lead, self.lead, False
+        action = self.chunk[self.index]
+        self.index += 1
+        return action
+
+
+@dataclasses.dataclass
+class Args:
+    address: str = "tcp://127.0.0.1:5555"
+    """the policy server (python serve.py --ckpt ... --port N)"""
+    clients: tuple[int, ...] = (1, 4)
+    """numbers of concurrent clients to measure"""
+    requests: int = 200
+    """requests per client (bounded loop)"""
+    timeout: float = 10.0
+    """seconds to wait for one reply"""
+
+
+def request_loop(address, obs, requests, timeout, times, barrier):
+    client = PolicyClient(address, timeout)
+    try:
+        client(obs)  # warm
+        barrier.wait()
+        for _ in range(requests):
+            start = time.perf_counter()
+            client(obs)
+            times.append(time.perf_counter() - start)
+    finally:
+        client.close()
+
+
+def main(argv=None):
+    args = cli.parse(Args, argv, description=__doc__)
+    probe = PolicyClient(args.address, args.timeout)
+    info = probe.info()
+    probe.close()
+    horizons, rng = info["horizons"], np.random.default_rng(0)
+    obs = rng.normal(size=(1, horizons["observation"], info["obs_dim"])).astype(np.float32)
+    if info["cameras"]:
+        obs = {"state": obs, **{name: rng.integers(0, 256, (1, horizons["observation"], *size, 3), dtype=np.uint8)
+                                for name, size in info["cameras"].items()}}
+    print(f"{args.address}: {info['method']} at NFE {info['nfe']} ({info['backend']}), batch 1 per request")
+    print(f"{'clients':>7} | {'p50 ms':>7} | {'p99 ms':>7} | chunks/s")
+    results = []
+    for n in args.clients:
+        times, barrier = [], threading.Barrier(n + 1)
+        threads = [threading.Thread(target=request_loop, args=(args.address, obs, args.requests, args.timeout, times,
+                                                               barrier), daemon=True) for _ in range(n)]
+        for thread in threads:
+            thread.start()
+        barrier.wait(timeout=60)
+        start = time.perf_counter()
+        for thread in threads:
+            thread.join(timeout=args.timeout * args.requests)
+        wall = time.perf_counter() - start
+        ms = sorted(1000 * t for t in times)
+        row = {"clients": n, "p50_ms": statistics.median(ms), "p99_ms": ms[min(len(ms) - 1, int(0.99 * len(ms)))],
+               "chunks_per_s": len(ms) / wall}
+        results.append(row)
+        print(f"{n:>7} | {row['p50_ms']:7.2f} | {row['p99_ms']:7.2f} | {row['chunks_per_s']:.0f}")
+    return results
+
+
+if __name__ == "__main__":
+    cli.run(main)

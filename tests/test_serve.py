@@ -1,0 +1,197 @@
+"""serve.py and robot/client.py on a real loopback socket: replies equal Policy's chunks for the same seeds, batched
+or not; malformed and wrongly shaped requests get error replies naming the field and the server goes on; a client
+that vanishes costs nothing; AsyncChunks asks ahead and switches chunks at the right entries. Every wait is bounded."""
+import selectors
+import signal
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+zmq = pytest.importorskip("zmq")
+
+import serve  # noqa: E402
+from conftest import ROOT, TINY, run  # noqa: E402
+from policy import Policy  # noqa: E402
+from robot.client import AsyncChunks, PolicyClient, ServerError, pack  # noqa: E402
+
+TIMEOUT = 10.0  # seconds any one reply may take
+
+
+@pytest.fixture(scope="module")
+def lasa_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("serve") / "run"
+    run("train.py", "--task", "lasa", "--data", "CShape", *TINY, "--epochs", "1", "--max-steps", "2", "--out", str(folder))
+    return folder
+
+
+@pytest.fixture
+def server(lasa_run):
+    """A server of the tiny LASA policy in a thread of this process, on a free loopback port."""
+    backend, info = serve.backend_of(serve.Args(ckpt=str(lasa_run)))
+    instance = serve.Server(backend, info, port=0, max_batch=8)
+    thread = threading.Thread(target=instance.serve, daemon=True)
+    thread.start()
+    yield instance
+    instance.stop()
+    thread.join(TIMEOUT)
+    assert not thread.is_alive()
+
+
+def observation(batch=1, seed=0):
+    return np.random.default_rng(seed).normal(size=(batch, 2, 3)).astype(np.float32) * 0.1 + [0, 0, 1]
+
+
+def raw_request(address, frames):
+    """Send raw frames from a fresh DEALER and return the decoded reply header."""
+    import json
+    socket = zmq.Context.instance().socket(zmq.DEALER)
+    socket.setsockopt(zmq.LINGER, 0)
+    socket.connect(address)
+    try:
+        socket.send_multipart(frames)
+        assert socket.poll(int(1000 * TIMEOUT)), "no reply"
+        return json.loads(socket.recv_multipart()[0])
+    finally:
+        socket.close(0)
+
+
+def test_defaults_listen_on_loopback_only():
+    assert serve.Args().host == "127.0.0.1"
+
+
+def test_replies_equal_the_policy_for_the_same_seed_batched_or_not(server, lasa_run):
+    policy = Policy.from_pretrained(lasa_run)
+    clients = [PolicyClient(server.address, TIMEOUT) for _ in range(4)]
+    try:
+        assert clients[0].info()["horizons"]["prediction"] == 16
+        for i, client in enumerate(clients):  # four requests in flight at once: answered by one batched call
+            client.send(observation(i + 1, seed=i), seed=10 + i)
+        for i, client in enumerate(clients):
+            expected = policy(observation(i + 1, seed=i), 1, torch.Generator().manual_seed(10 + i))
+            chunk = client.receive()
+            assert chunk.shape == (i + 1, 16, 3)
+            assert np.abs(chunk - expected).max() < 1e-5  # float32 sums in another order in a batch of 10
+            assert np.abs(np.linalg.norm(chunk, axis=-1) - 1).max() < 1e-6
+        two = clients[0](observation(), nfe=2, seed=3)
+        assert np.abs(two - policy(observation(), 2, torch.Generator().manual_seed(3))).max() < 1e-6
+    finally:
+        for client in clients:
+            client.close()
+
+
+@pytest.mark.parametrize("frames, named", [
+    ([b"not json"], "JSON header"),
+    ([b'{"id": 1}'], "'obs'"),
+    (pack({"id": 1, "obs": {"state": {"shape": [1, 5], "dtype": "float32"}}}, [np.zeros((1, 5), np.float32)]),
+     "obs['state'] must be (B, 2, 3)"),
+    (pack({"id": 1, "obs": {"state": {"shape": [1, 2, 3], "dtype": "uint8"}}}, [np.zeros((1, 2, 3), np.uint8)]),
+     "obs['state'] must be"),
+    ([b'{"id": 1, "obs": {"state": {"shape": [1, 2, 3], "dtype": "float32"}}}', b"short"], "24 bytes, got 5"),
+    ([b'{"id": 1, "obs": {"state": {"shape": [1, 2, 3], "dtype": "float32"}}}'], "names 1 arrays, the message carries 0"),
+    (pack({"id": 1, "obs": {"state": {"shape": [1, 2, 3], "dtype": "float32"},
+                            "front": {"shape": [1], "dtype": "uint8"}}}, [np.zeros((1, 2, 3), np.float32),
+                                                                           np.zeros(1, np.uint8)]), "unknown ['front']"),
+    (pack({"id": 1, "seed": -4, "obs": {"state": {"shape": [1, 2, 3], "dtype": "float32"}}},
+          [np.zeros((1, 2, 3), np.float32)]), "'seed'"),
+])
+def test_a_bad_request_gets_an_error_naming_it_and_the_server_goes_on(server, frames, named):
+    header = raw_request(server.address, frames)
+    assert named in header["error"]
+    client = PolicyClient(server.address, TIMEOUT)
+    try:
+        assert client(observation()).shape == (1, 16, 3)
+    finally:
+        client.close()
+
+
+def test_a_vanished_client_costs_nothing(server):
+    for _ in range(5):  # ask and leave before the reply
+        gone = PolicyClient(server.address, TIMEOUT)
+        gone.send(observation(4))
+        gone.close()
+    client = PolicyClient(server.address, TIMEOUT)
+    try:
+        for _ in range(3):
+            assert client(observation()).shape == (1, 16, 3)
+        with pytest.raises(ServerError, match="obs"):
+            client.send(np.zeros((1, 3, 3)))
+            client.receive()
+    finally:
+        client.close()
+
+
+class Counting:
+    """A client stand-in: chunk k holds the value k + the observation's value in every entry of step i + 100 k."""
+
+    def __init__(self):
+        self.sent, self.calls, self.arrived = [], 0, True
+
+    def chunk(self, obs):
+        k = self.calls
+        self.calls += 1
+        return (100 * k + np.arange(16))[None, :, None] + 0 * obs[:, :1, :1]
+
+    def __call__(self, obs):
+        return self.chunk(obs)
+
+    def send(self, obs):
+        self.sent.append(self.chunk(obs))
+
+    def ready(self):
+        return self.arrived
+
+    def receive(self):
+        return self.sent.pop(0)
+
+
+def test_async_chunks_ask_lead_steps_ahead_and_start_the_next_chunk_at_entry_lead():
+    client = Counting()
+    loop = AsyncChunks(client, action_horizon=8, lead=3)
+    actions = [float(loop.act(np.zeros((1, 2, 3)))[0]) for _ in range(24)]
+    # chunk 0 from step 0 for steps 0..7; chunk 1 asked at step 5, used from its entry 3 at step 8; and so on
+    assert actions[:8] == list(range(8))
+    assert actions[8:16] == [100 + i for i in range(3, 11)]
+    assert actions[16:24] == [200 + i for i in range(3, 11)]
+    assert loop.switches == 2 and loop.waits == 0
+    with pytest.raises(ValueError, match="lead"):
+        AsyncChunks(client, 8, lead=9)
+
+
+def test_async_chunks_on_a_real_server_switch_chunks_every_ta_steps(server):
+    client = PolicyClient(server.address, TIMEOUT)
+    try:
+        loop = AsyncChunks(client, action_horizon=8, lead=2)
+        actions = np.stack([loop.act(observation()) for _ in range(20)])
+        assert actions.shape == (20, 3) and loop.switches == 2
+        assert np.abs(np.linalg.norm(actions, axis=-1) - 1).max() < 1e-6
+    finally:
+        client.close()
+
+
+def test_serve_command_answers_then_stops_on_sigterm(lasa_run):
+    process = subprocess.Popen([sys.executable, "serve.py", "--ckpt", str(lasa_run), "--port", "0", "--threads", "1"],
+                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        selector = selectors.DefaultSelector()
+        selector.register(process.stdout, selectors.EVENT_READ)
+        assert selector.select(timeout=60), "serve.py printed nothing"
+        line = process.stdout.readline()
+        assert "127.0.0.1" in line, line
+        client = PolicyClient(line.split(" at ")[-1].strip(), TIMEOUT)
+        try:
+            chunk = client(observation(), seed=5)
+            expected = Policy.from_pretrained(lasa_run)(observation(), 1, torch.Generator().manual_seed(5))
+            assert np.abs(chunk - expected).max() < 1e-6
+        finally:
+            client.close()
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=TIMEOUT) == 0
+        assert "stopped after 1 chunks" in process.stderr.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(TIMEOUT)
