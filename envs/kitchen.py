@@ -30,8 +30,8 @@ Evaluation: 50 episodes from seeds 100000 + i, 280 steps each (the registered li
 
 Demonstrations: `load_minari` reads minari's `main_data.hdf5` (episode_N/{observations/observation,
 actions, rewards, terminations, truncations}); `load_d4rl` reads D4RL's flat kitchen hdf5 (observations
-(N, 60), actions (N, 9), terminals, and timeouts where present). Both keep joint space from the file and make each step's
-action the end-effector pose that forward kinematics gives for the next step's joints (and its fingers).
+(N, 60), actions (N, 9), terminals, and timeouts where present). Both keep joint space from the file and make
+each step's action the end-effector pose that forward kinematics gives for the next step's joints (and its fingers).
 `python -m envs.kitchen_expert` generates our own, written in the same minari layout; the default --data,
 data/kitchen_expert.hdf5, is recorded on first use.
 
