@@ -1,38 +1,44 @@
 """Per-chunk inference latency at batch 1, every method at NFE 1, 2, 5 and 10, beside one bare forward.
 
-    python -m benchmarks.latency [--repeats 100] [--threads 0] [--compile]
+    python -m benchmarks.latency [--repeats 100] [--threads 2] [--compile] [--onnx] [--settings LASA Cameras]
 
 A chunk is the whole policy call: an observation stack in (numpy), normalisation, encoding, the
 sampler's start, `nfe` network evaluations and the manifold maps, an action chunk on the manifold out
-(numpy). The bare forward is one call of the same network on a tensor already in place. Medians over
+(numpy). The bare forward is one call of the same network (encoder and UNet) on tensors already in place.
+--compile and --onnx add, at NFE 1 and in the same rounds, the policy with its network under torch.compile
+and the whole policy exported as one ONNX graph (export.py) under onnxruntime with as many threads. Medians over
 --repeats rounds, all in one run: a round times the bare forward and every NFE of one method in turn,
 and the methods take turns in 20 blocks of rounds, so that drift of the machine hits all alike. Weights are random (latency does not depend on them).
 Networks: the state networks of spherical LASA, spherical Push-T (20 observed numbers: the agent and
 nine keypoints of the block, action on S^2) and Franka Kitchen (the 60-number state, action on
-R^3 x S^3 x R^2), with train.py's default widths; and on request (--settings Push-T-DP) Push-T's
-with Diffusion Policy's widths (256, 512, 1024), for reference. --compile adds torch.compile'd networks beside the eager ones.
+R^3 x S^3 x R^2), with train.py's default widths; on request (--settings Push-T-DP) Push-T's with
+Diffusion Policy's widths (256, 512, 1024), for reference, and (--settings Cameras) the arm's two-camera
+policy: the 7 joint numbers and two 96 x 96 cameras (front, wrist), each through its ResNet-18, action in R^7.
 """
 import dataclasses
 import functools
+import pathlib
 import statistics
+import tempfile
 import time
 
 import numpy as np
 import torch
-
+from tqdm import tqdm
 
 import cli
 from manifolds import Euclidean, Power, Product, Sphere, make_prior
-from policy import METHODS, PAPER_NAMES, Normalizer, Policy, build_net, make_method
+from policy import METHODS, PAPER_NAMES, Normalizer, Policy, as_observation, build_net, make_method
 from train import NetArgs
 
 NFES = (1, 2, 5, 10)
 KITCHEN = Product(Euclidean(3), Sphere(3), Euclidean(2))
-SETTINGS = {  # name: (action manifold, observation size, UNet widths)
-    "LASA": (Sphere(2), 3, NetArgs().down_dims),
-    "Push-T": (Sphere(2), 20, NetArgs().down_dims),
-    "Kitchen": (KITCHEN, 60, NetArgs().down_dims),
-    "Push-T-DP": (Sphere(2), 20, (256, 512, 1024)),  # opt-in: --settings Push-T-DP (slow)
+SETTINGS = {  # name: (action manifold, observation size, UNet widths, cameras {name: (H, W)})
+    "LASA": (Sphere(2), 3, NetArgs().down_dims, {}),
+    "Push-T": (Sphere(2), 20, NetArgs().down_dims, {}),
+    "Kitchen": (KITCHEN, 60, NetArgs().down_dims, {}),
+    "Push-T-DP": (Sphere(2), 20, (256, 512, 1024), {}),  # opt-in: --settings Push-T-DP (slow)
+    "Cameras": (Euclidean(7), 7, NetArgs().down_dims, {"front": (96, 96), "wrist": (96, 96)}),  # opt-in
 }
 
 
@@ -43,11 +49,13 @@ class Args:
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
     compile: bool = False
-    """also time torch.compile'd networks"""
+    """also time the policy with its network under torch.compile (NFE 1)"""
+    onnx: bool = False
+    """also time the policy exported as one ONNX graph under onnxruntime (NFE 1; needs the deploy extra)"""
     methods: tuple[str, ...] = tuple(METHODS)
     """which methods to time"""
     settings: tuple[str, ...] = ("LASA", "Push-T", "Kitchen")
-    """which networks to time, of LASA, Push-T, Kitchen and Push-T-DP"""
+    """which networks to time, of LASA, Push-T, Kitchen, Push-T-DP and Cameras"""
 
 
 def interleaved_medians_ms(groups, repeats, blocks=20, warmup=2):
@@ -67,29 +75,49 @@ def interleaved_medians_ms(groups, repeats, blocks=20, warmup=2):
 
 
 def build(setting, method_name, horizon=16, obs_horizon=2):
-    action, obs_dim, widths = SETTINGS[setting]
+    """(policy of random weights, observation (numpy, batch 1), export.py's metadata of it)."""
+    action, obs_dim, widths, cameras = SETTINGS[setting]
     centers = [Sphere(f.dim).proj(torch.ones(f.ambient_dim)) for f in getattr(action, "factors", (action,))
                if isinstance(f, Sphere)]
     method = make_method(method_name, Power(action, horizon), 1.0, 1.0, centers)
     spec = {"action_dim": action.ambient_dim, "obs_dim": obs_dim, "obs_horizon": obs_horizon,
-            "n_times": method.n_times, **dataclasses.asdict(NetArgs(down_dims=widths))}
+            "n_times": method.n_times, **dataclasses.asdict(NetArgs(down_dims=widths)),
+            **({"cameras": cameras} if cameras else {})}
     torch.manual_seed(0)
     net = build_net(spec).eval()
     prior = make_prior(action, sphere="hemi", means=centers)
     normalizer = Normalizer(torch.zeros(obs_dim), torch.ones(obs_dim))
-    return Policy(net, method, prior, normalizer, horizon), np.random.default_rng(0).normal(size=(1, obs_horizon, obs_dim))
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(1, obs_horizon, obs_dim))
+    if cameras:
+        obs = {"state": obs, **{name: rng.integers(0, 256, (1, obs_horizon, *size, 3), dtype=np.uint8)
+                                for name, size in cameras.items()}}
+    meta = {"method": method_name, "lambda_anchor": 1.0, "lambda_semi": 1.0, "manifold": repr(action), "nfe": 1,
+            "prior": {"sphere": "hemi", "scale": 1.0, "means": [c.tolist() for c in centers]},
+            "horizons": {"observation": obs_horizon, "prediction": horizon, "action": horizon // 2},
+            "obs_dim": obs_dim, "cameras": {k: list(v) for k, v in cameras.items()}}
+    return Policy(net, method, prior, normalizer, horizon), obs, meta
 
 
-def bare_forward(policy):
+def bare_forward(policy, obs):
+    """One call of the network, encoder and UNet, on tensors already in place."""
     net, horizon = policy.net, policy.horizon
     a = torch.randn(1, horizon, net.unet.final[-1].out_channels)
     times = tuple(torch.full((1,), 0.5) for _ in range(net.unet.n_times))
-    cond = torch.randn(1, net.encoder.out_dim)
+    o = as_observation(obs)
 
     def call():
         with torch.inference_mode():
-            net(a, times, cond)
+            net(a, times, net.encode(o))
     return call
+
+
+def exported(policy, meta, folder, threads):
+    """The policy as one ONNX graph under onnxruntime (export.py), called as Policy."""
+    import export
+
+    path = export.export_policy(policy, pathlib.Path(folder) / f"{meta['method']}.onnx", 1, meta)
+    return export.OnnxPolicy(path, threads)
 
 
 def main(argv=None):
@@ -100,28 +128,40 @@ def main(argv=None):
         unknown = [name for name in names if name not in known]
         if unknown:
             raise ValueError(f"{field}: unknown {', '.join(unknown)}; choose from {', '.join(known)}")
+    deploy = [v for v, on in (("compiled", args.compile), ("onnxruntime", args.onnx)) if on]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; median of {args.repeats} rounds at batch 1, ms")
+    folder = tempfile.TemporaryDirectory()
     for setting in args.settings:
-        variants = [("eager", lambda p: p)] + ([("compiled", compiled)] if args.compile else [])
-        for variant, prepare in variants:
-            groups = {}
+        groups = {}
+        for name in tqdm(args.methods, desc=f"{setting}: building" + (" and exporting" if args.onnx else ""),
+                         leave=False):
+            policy, obs, meta = build(setting, name)
+            groups[name] = {"bare": bare_forward(policy, obs), **{nfe: functools.partial(policy, obs, nfe) for nfe in NFES}}
+            if args.compile:
+                groups[name]["compiled"] = functools.partial(build(setting, name)[0].compile(), obs, 1)
+            if args.onnx:
+                groups[name]["onnxruntime"] = functools.partial(exported(policy, meta, folder.name,
+                                                                         torch.get_num_threads()), obs)
+        ms = interleaved_medians_ms(groups, args.repeats)
+        print(f"\n{setting} (eager; {sum(p.numel() for p in policy.net.parameters()) / 1e6:.2f} M parameters)")
+        print(f"{'method':<9}| {'bare fwd':>8} | " + " | ".join(f"NFE {n:<3}" for n in NFES) + " | NFE 1 / fwd")
+        for name in args.methods:
+            print(f"{PAPER_NAMES[name]:<9}| {ms[name, 'bare']:8.3f} | "
+                  + " | ".join(f"{ms[name, n]:7.3f}" for n in NFES) + f" | {ms[name, 1] / ms[name, 'bare']:.2f}x")
+        for head in ("rmfp-x1", "rmfp-v") if "rfmp" in args.methods else ():
+            if head in args.methods:
+                print(f"RFM at NFE 10 / {PAPER_NAMES[head]} at NFE 1: {ms['rfmp', 10] / ms[head, 1]:.1f}x")
+        if deploy:
+            print(f"\n{setting} at NFE 1: the policy call, eager" + "".join(f", {v}" for v in deploy)
+                  + "; (/ fwd: over the eager bare forward)")
+            print(f"{'method':<9}| {'bare fwd':>8} | {'eager':>7} | " + " | ".join(f"{v:>11}" for v in deploy)
+                  + " | " + " | ".join(f"{v[:7]} / fwd" for v in ["eager", *deploy]))
             for name in args.methods:
-                policy, obs = build(setting, name)
-                policy = prepare(policy)
-                groups[name] = {"bare": bare_forward(policy), **{nfe: functools.partial(policy, obs, nfe) for nfe in NFES}}
-            ms = interleaved_medians_ms(groups, args.repeats)
-            print(f"\n{setting} ({variant}; {sum(p.numel() for p in policy.net.parameters()) / 1e6:.2f} M parameters)")
-            print(f"{'method':<9}| {'bare fwd':>8} | " + " | ".join(f"NFE {n:<3}" for n in NFES) + " | NFE 1 / fwd")
-            for name in args.methods:
-                print(f"{PAPER_NAMES[name]:<9}| {ms[name, 'bare']:8.3f} | "
-                      + " | ".join(f"{ms[name, n]:7.3f}" for n in NFES) + f" | {ms[name, 1] / ms[name, 'bare']:.2f}x")
-            for head in ("rmfp-x1", "rmfp-v") if "rfmp" in args.methods else ():
-                if head in args.methods:
-                    print(f"RFM at NFE 10 / {PAPER_NAMES[head]} at NFE 1: {ms['rfmp', 10] / ms[head, 1]:.1f}x")
-
-
-def compiled(policy):
-    return policy.compile()
+                row = [ms[name, 1]] + [ms[name, v] for v in deploy]
+                print(f"{PAPER_NAMES[name]:<9}| {ms[name, 'bare']:8.3f} | {row[0]:7.3f} | "
+                      + " | ".join(f"{t:11.3f}" for t in row[1:]) + " | "
+                      + " | ".join(f"{t / ms[name, 'bare']:12.2f}x" for t in row))
+    folder.cleanup()
 
 
 if __name__ == "__main__":

@@ -1,5 +1,11 @@
 """Run a trained policy on the YAM arm in closed loop: python -m robot.deploy --ckpt PATH --can can0
-[--nfe 1] [--hz 10] [--steps N] [--dry-run] [--sim].
+[--nfe 1] [--hz 10] [--steps N] [--dry-run] [--sim], or --onnx policy.onnx, or --server tcp://HOST:PORT.
+
+The policy is a checkpoint's (PyTorch), an exported graph (export.py, under onnxruntime) or a policy server's
+(serve.py): with --server the next chunk is asked for --lead steps before the current one runs out, while the
+arm goes on with the current one (robot/client.py's AsyncChunks), so the arm does not wait on the network.
+--blend blends each chunk into the previous one's continuation on the action manifold and --candidates K
+executes the nearest of K prior draws (blending.py; with --ckpt or --onnx).
 
 Every 1 / hz seconds: observe (the proprioception and the newest frame of each camera, resized to the
 training size), and every Ta steps ask the policy for a chunk of Tp targets from the last To observations;
@@ -20,7 +26,9 @@ import numpy as np
 import torch
 
 import cli
+from manifolds import manifold_from_repr
 from policy import load_checkpoint, policy_from_checkpoint
+from robot.client import AsyncChunks, PolicyClient, ServerError
 from robot.gravity import MujocoGravity
 from robot.yam import ArmConfig, ArmHalted, UnsafeCommand, YAM
 
@@ -29,6 +37,18 @@ from robot.yam import ArmConfig, ArmHalted, UnsafeCommand, YAM
 class Args:
     ckpt: str = ""
     """checkpoint of a policy trained with train.py --task yam"""
+    onnx: str = ""
+    """instead of --ckpt: a policy exported by export.py, run under onnxruntime"""
+    server: str = ""
+    """instead of --ckpt: a policy server's address (python serve.py), e.g. tcp://127.0.0.1:5555"""
+    lead: int = 2
+    """with --server: ask for the next chunk this many steps before the current one runs out"""
+    server_timeout: float = 2.0
+    """with --server: seconds to wait for a chunk before stopping the arm"""
+    blend: bool = False
+    """blend each chunk into the previous chunk's continuation on the action manifold (blending.py)"""
+    candidates: int = 1
+    """draw this many prior samples per chunk and execute the one nearest the previous continuation"""
     can: str = "can0"
     """SocketCAN interface of the arm"""
     nfe: int = 1
@@ -70,9 +90,26 @@ class Args:
     """with --sim: write every frame the simulated motors received to this JSON file at the end"""
 
 
-def image_sizes(args, checkpoint):
-    """{camera: (H, W)} the policy's encoder takes (from the checkpoint, or --image-size for all); {} for state."""
-    cameras = checkpoint["net"].get("cameras") or {}
+def policy_source(args):
+    """(policy(obs, nfe, generator) -> chunk (1, Tp, D), its description: task, manifold, horizons, cameras) of
+    --ckpt, --onnx or --server."""
+    if sum(map(bool, (args.ckpt, args.onnx, args.server))) != 1:
+        raise ValueError("give one of --ckpt (a checkpoint), --onnx (an exported policy) or --server (a policy server)")
+    if args.onnx:
+        from export import OnnxPolicy
+        policy = OnnxPolicy(args.onnx, args.threads)
+        return policy, policy.meta
+    if args.server:
+        client = PolicyClient(args.server, args.server_timeout)
+        return client, client.info()
+    checkpoint = load_checkpoint(args.ckpt)
+    return policy_from_checkpoint(checkpoint), {
+        "task": checkpoint["config"].get("task"), "manifold": checkpoint["manifold"],
+        "horizons": checkpoint["horizons"], "cameras": checkpoint["net"].get("cameras") or {}}
+
+
+def image_sizes(args, cameras):
+    """{camera: (H, W)} the policy's encoder takes (its own, or --image-size for all); {} for state."""
     if args.image_size:
         if len(args.image_size) != 2:
             raise ValueError(f"--image-size takes a height and a width, got {args.image_size}")
@@ -104,15 +141,23 @@ def main(argv=None):
     args = cli.parse(Args, argv, description=__doc__)
     if args.threads:
         torch.set_num_threads(args.threads)
-    checkpoint = load_checkpoint(args.ckpt)
-    config = checkpoint["config"]
-    if config.get("task") != "yam":
-        raise ValueError(f"{args.ckpt} was trained on --task {config.get('task')}, not yam")
-    policy = policy_from_checkpoint(checkpoint)
-    obs_horizon, action_horizon = checkpoint["horizons"]["observation"], checkpoint["horizons"]["action"]
-    sizes = image_sizes(args, checkpoint)
+    policy, description = policy_source(args)
+    if description.get("task") != "yam":
+        raise ValueError(f"{args.ckpt or args.onnx or args.server} was trained on --task {description.get('task')}, not yam")
+    if args.server and (args.blend or args.candidates > 1):
+        raise ValueError("--blend and --candidates run with --ckpt or --onnx (a server's chunks arrive asynchronously)")
+    obs_horizon, action_horizon = description["horizons"]["observation"], description["horizons"]["action"]
+    sizes = image_sizes(args, description["cameras"])
     with_cameras = bool(sizes)
     generator = torch.Generator().manual_seed(args.seed)
+    if args.blend or args.candidates > 1:
+        from blending import ChunkExecutor
+        executor = ChunkExecutor(policy, manifold_from_repr(description["manifold"]), action_horizon, args.blend,
+                                 args.candidates, args.nfe, generator)
+        policy = lambda obs, nfe, generator: executor(obs)  # noqa: E731 (the executor holds nfe and generator)
+    ahead = None
+    if args.server:
+        ahead = AsyncChunks(policy, action_horizon, args.lead)
 
     arm, cameras, sim = open_setup(args, with_cameras)
     unknown = set(sizes) - set(cameras)
@@ -132,13 +177,16 @@ def main(argv=None):
             history.append(frame)
             while len(history) < obs_horizon:  # the first observation repeated, as the training windows pad
                 history.appendleft(frame)
-            if step % action_horizon == 0:
-                if with_cameras:
-                    obs = {k: np.stack([h[k] for h in history])[None] for k in frame}
-                else:
-                    obs = np.stack([h["state"] for h in history])[None]
-                chunk = policy(obs, args.nfe, generator)[0]  # (Tp, 7)
-            target = chunk[step % action_horizon]
+            if with_cameras:
+                obs = {k: np.stack([h[k] for h in history])[None] for k in frame}
+            else:
+                obs = np.stack([h["state"] for h in history])[None]
+            if ahead is not None:
+                target = ahead.act(obs)
+            else:
+                if step % action_horizon == 0:
+                    chunk = policy(obs, args.nfe, generator)[0]  # (Tp, 7)
+                target = chunk[step % action_horizon]
             try:
                 safe = arm.check(target[:6], target[6])
             except UnsafeCommand as error:
@@ -152,7 +200,8 @@ def main(argv=None):
             step += 1
             wake += period
             time.sleep(max(0.0, wake - time.monotonic()))
-        print(f"{step} steps in {time.monotonic() - start:.1f} s, {sent} targets sent")
+        waited = f"; the arm waited for {ahead.waits} of {ahead.switches} chunks" if ahead is not None else ""
+        print(f"{step} steps in {time.monotonic() - start:.1f} s, {sent} targets sent{waited}")
     except KeyboardInterrupt:
         print(f"stopped by Ctrl-C after {step} steps; damping, then disabling", file=sys.stderr)
     except UnsafeCommand:
@@ -160,8 +209,13 @@ def main(argv=None):
         raise ValueError(f"the policy's target at step {step} was refused: {refused}") from None
     except ArmHalted as error:
         raise ValueError(f"the arm halted at step {step}: {error}") from None
+    except (TimeoutError, ServerError) as error:  # the policy server's silence or its error reply
+        print(f"no chunk at step {step}: {error}; damping, then disabling", file=sys.stderr)
+        raise ValueError(f"the policy server gave no chunk at step {step}: {error}") from None
     finally:
         arm.close()
+        if args.server:
+            policy.close()
         for camera in cameras.values():
             camera.stop()
         if sim is not None:

@@ -195,3 +195,56 @@ def test_serve_command_answers_then_stops_on_sigterm(lasa_run):
         if process.poll() is None:
             process.kill()
             process.wait(TIMEOUT)
+
+
+SIM = ["--sim", "--rate-hz", "100", "--reply-timeout", "1.0"]  # tests/test_robot.py's deadlines for a shared machine
+SAFE_POSE = [0.4, 0.8, 0.8, 0.1, 0.1, 0.1, 0.7]  # a pose inside the arm's limits
+
+
+def reaching_policy():
+    """An RMF-x1 policy on R^7 whose network answers SAFE_POSE at every step (its last layer: weights 0, bias the
+    pose), so that the arm's safety layer passes every target; state observations (the 7 joint numbers)."""
+    from manifolds import Euclidean, Power, make_prior
+    from policy import Normalizer, build_net, make_method
+    torch.manual_seed(0)
+    action = Euclidean(7)
+    net = build_net({"action_dim": 7, "obs_dim": 7, "obs_horizon": 2, "n_times": 2, "down_dims": (8,),
+                     "kernel_size": 5, "n_groups": 4, "time_embed_dim": 8})
+    with torch.no_grad():
+        net.unet.final[-1].weight.zero_()
+        net.unet.final[-1].bias.copy_(torch.tensor(SAFE_POSE))
+    policy = Policy(net, make_method("rmfp-x1", Power(action, 16)), make_prior(action, sphere="hemi", means=[]),
+                    Normalizer(torch.zeros(7), torch.ones(7)), 16)
+    info = {"method": "rmfp-x1", "task": "yam", "lambda_anchor": 1.0, "lambda_semi": 1.0, "manifold": "Euclidean(7)",
+            "nfe": 1, "prior": {"sphere": "hemi", "scale": 1.0, "means": []},
+            "horizons": {"observation": 2, "prediction": 16, "action": 8}, "obs_dim": 7, "cameras": {}}
+    return policy, info
+
+
+def test_deploy_runs_the_arm_from_a_policy_server_asking_ahead():
+    from robot import deploy
+    policy, info = reaching_policy()
+    instance = serve.Server(serve.TorchBackend(policy, 1), {**info, "backend": "pytorch"}, port=0)
+    thread = threading.Thread(target=instance.serve, daemon=True)
+    thread.start()
+    try:
+        result = deploy.main(["--server", instance.address, "--steps", "20", "--lead", "2", "--threads", "1", *SIM])
+    finally:
+        instance.stop()
+        thread.join(TIMEOUT)
+    assert result == {"steps": 20, "sent": 20}
+    assert instance.answered == 3  # the first chunk, then two asked 2 steps before the switches at steps 8 and 16
+
+
+def test_deploy_runs_an_exported_policy_with_blending(tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    import export
+    from robot import deploy
+    policy, info = reaching_policy()
+    path = export.export_policy(policy, tmp_path / "yam.onnx", 1, info)
+    result = deploy.main(["--onnx", str(path), "--steps", "10", "--threads", "1", "--blend", "--candidates", "2",
+                          "--dry-run", *SIM])
+    assert result == {"steps": 10, "sent": 0}
+    assert capsys.readouterr().out.count("would send joints [0.4, 0.8, 0.8, 0.1") == 10
+    with pytest.raises(ValueError, match="give one of --ckpt"):
+        deploy.main(["--onnx", str(path), "--server", "tcp://127.0.0.1:1", *SIM])
