@@ -13,15 +13,21 @@ file's metadata, exactly as Policy does, and answers policy(obs, nfe, generator)
 
 --nfe K: every sampler here is deterministic given a_0 (flow-map jumps, exponential-map Euler steps, DDIM with
 eta = 0 for RDP and DP), so the K evaluations are unrolled into the graph, K copies of the network's operators
-on shared weights (K = 1, the default, is RMFP's policy). A sampler that cannot be traced into one graph (a
-branch on the values of its tensors) is refused with the reason. The ONNX model records the checkpoint's
+on shared weights (K = 1, the default, is RMFP's policy). A sampler that cannot be traced into one graph, one
+that branches in Python on the values of its tensors, is refused with the reason and the line that branches
+(today Sphere.log's test for the cut locus, which the x1 head's jumps before the last and RDP on spheres call;
+the 1-NFE policies of both heads, RFM, RMF-v at any NFE and DP export). The ONNX model records the checkpoint's
 method, manifold, prior, horizons and cameras, and the NFE, in its metadata ("rmfp" key, JSON).
 
 Exports: Args, PolicyGraph, metadata, example_observation, export_policy, onnx_session, OnnxPolicy, main.
 """
+import contextlib
 import dataclasses
+import io
 import json
+import logging
 import pathlib
+import re
 import warnings
 
 import numpy as np
@@ -103,6 +109,20 @@ def example_inputs(policy, batch=2):
     return (state, *frames, a0)
 
 
+def tracing_failure(error):
+    """The first line of the innermost cause of a failed export, with the line of our code that raised it."""
+    cause = error
+    while cause.__cause__ is not None:
+        cause = cause.__cause__
+    text = str(cause)
+    first = (text.strip().splitlines() or [type(cause).__name__])[0]
+    where = re.search(r'The following call raised this error:\s*File "([^"]+)", line (\d+), in (\w+)\s*\n\s*(.+)', text)
+    if where:
+        file, line, function, code = where.groups()
+        first += f" (a branch on a tensor's value: {pathlib.Path(file).name}:{line} in {function}: {code.strip()})"
+    return first
+
+
 def export_policy(policy, path, nfe=1, meta=None, optimize=False):
     """Write `policy` at `nfe` as one ONNX graph at `path` (opset 18, batch axis free); returns the path."""
     if nfe < 1:
@@ -112,19 +132,20 @@ def export_policy(policy, path, nfe=1, meta=None, optimize=False):
     names = ["state", *graph.cameras, "a0"]
     batch = torch.export.Dim("batch", min=1)
     dynamic = ({0: batch}, tuple({0: batch} for _ in inputs[1:]))  # forward(state, *frames_and_a0)
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")  # the exporter's notes on torchvision and pytree internals
+    chatter = io.StringIO()  # the exporter's notes, and its dump of the traced graph when tracing fails
+    with warnings.catch_warnings(), torch.no_grad(), contextlib.redirect_stdout(chatter), \
+            contextlib.redirect_stderr(chatter):
+        warnings.simplefilter("ignore")
+        logging.disable(logging.WARNING)
         try:
             program = torch.onnx.export(graph, inputs, dynamo=True, opset_version=OPSET, input_names=names,
                                         output_names=["chunk"], dynamic_shapes=dynamic, optimize=optimize,
                                         verbose=False)
         except Exception as error:
-            cause = error
-            while cause.__cause__ is not None:
-                cause = cause.__cause__
-            first = (str(cause).strip().splitlines() or [type(cause).__name__])[0]
-            name = type(policy.method).__name__
-            raise ValueError(f"the {name} sampler at --nfe {nfe} could not be traced into one graph: {first}") from None
+            raise ValueError(f"the {type(policy.method).__name__} sampler at --nfe {nfe} could not be traced into one "
+                             f"graph: {tracing_failure(error)}") from None
+        finally:
+            logging.disable(logging.NOTSET)
     model = program.model_proto
     if meta is not None:
         entry = model.metadata_props.add()

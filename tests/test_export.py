@@ -91,6 +91,7 @@ class BranchingMethod:
 def test_a_sampler_that_is_not_one_graph_is_refused_with_the_reason(tmp_path):
     policy, _ = tiny_policy(Sphere(2), 3)
     policy.method = BranchingMethod(policy.method)
-    with pytest.raises(ValueError, match="BranchingMethod sampler at --nfe 1 could not be traced into one graph"):
+    with pytest.raises(ValueError, match=r"BranchingMethod sampler at --nfe 1 could not be traced into one graph: .*"
+                                         r"a branch on a tensor's value: test_export.py:\d+ in sample"):
         export.export_policy(policy, tmp_path / "x.onnx")
     assert not (tmp_path / "x.onnx").exists()
