@@ -155,7 +155,7 @@ def main(argv=None):
             print(f"\n{setting} at NFE 1: the policy call, eager" + "".join(f", {v}" for v in deploy)
                   + "; (/ fwd: over the eager bare forward)")
             print(f"{'method':<9}| {'bare fwd':>8} | {'eager':>7} | " + " | ".join(f"{v:>11}" for v in deploy)
-                  + " | " + " | ".join(f"{v[:7]} / fwd" for v in ["eager", *deploy]))
+                  + " | " + " | ".join(f"{v[:7] + ' / fwd':>13}" for v in ["eager", *deploy]))
             for name in args.methods:
                 row = [ms[name, 1]] + [ms[name, v] for v in deploy]
                 print(f"{PAPER_NAMES[name]:<9}| {ms[name, 'bare']:8.3f} | {row[0]:7.3f} | "
