@@ -182,6 +182,12 @@ class Args:
     """requests per client (bounded loop)"""
     timeout: float = 10.0
     """seconds to wait for one reply"""
+    hz: float = 10.0
+    """then a control loop at this rate through AsyncChunks (0: none), counting the chunks the arm waited for"""
+    steps: int = 80
+    """steps of that control loop"""
+    lead: int = 2
+    """steps ahead that loop asks for the next chunk"""
 
 
 def request_loop(address, obs, requests, timeout, times, barrier):
@@ -226,6 +232,20 @@ def main(argv=None):
                "chunks_per_s": len(ms) / wall}
         results.append(row)
         print(f"{n:>7} | {row['p50_ms']:7.2f} | {row['p99_ms']:7.2f} | {row['chunks_per_s']:.0f}")
+    if args.hz > 0:
+        client = PolicyClient(args.address, args.timeout)
+        loop, period = AsyncChunks(client, horizons["action"], args.lead), 1.0 / args.hz
+        wake = time.monotonic()
+        try:
+            for _ in range(args.steps):
+                loop.act(obs)
+                wake += period
+                time.sleep(max(0.0, wake - time.monotonic()))
+        finally:
+            client.close()
+        print(f"control loop at {args.hz:g} Hz, asking {args.lead} steps ahead: the arm waited for {loop.waits} of "
+              f"{loop.switches} chunks")
+        results.append({"hz": args.hz, "waits": loop.waits, "switches": loop.switches})
     return results
 
 
