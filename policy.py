@@ -39,7 +39,7 @@ PAPER_NAMES = {"rfmp": "RFM", "rmfp-v": "RMF-v", "rmfp-x1": "RMF-x1", "rdp-eps":
 
 
 def make_method(name, chunk_manifold, lambda_anchor=1.0, lambda_semi=1.0, centers=(), weight_velocity=False,
-                spacing="trailing"):
+                spacing="leading"):
     """A method by name. `centers`: the Frechet means of the spherical factors (sphere_means); `weight_velocity`:
     the pole weight on RMF-v's losses too (rmfp.RMFP); `spacing`: the diffusion methods' DDIM grid (rdp)."""
     if name not in METHODS:

@@ -6,12 +6,15 @@ Schedule: Diffusion Policy's, the cosine schedule with T = 100 training levels k
 The network reads the level as its time input k / T (0 clean, towards 1 noise; the embedding's factor
 100 turns it into DP's integer timestep). The NFE budget K visits K levels, noisiest first, then the clean
 level, abar = 1 (`sampling_levels`), on one of two grids:
-    "trailing" (the default)  T - 1 - round(j T / K), j = 0..K-1: [99] at K = 1, [99, 49] at K = 2; the first
-                              evaluation sees the level its input was drawn at.
-    "leading"                 (K - 1 - j) floor(T / K): [0] at K = 1, [50, 0] at K = 2; the default of the
-                              diffusers DDIMScheduler that Diffusion Policy samples with. At K = 1 the network
-                              reads pure noise as the clean level 0, which explains the paper's DP at 0.0 on
-                              Robomimic at 1 NFE. Measured on LASA in RESULTS.md.
+    "leading" (the default)  (K - 1 - j) floor(T / K), j = 0..K-1: [0] at K = 1, [50, 0] at K = 2; the default
+                             of the diffusers DDIMScheduler that Diffusion Policy samples with. At K = 1 the
+                             network reads pure noise as the clean level 0, which explains the paper's DP at 0.0
+                             on Robomimic at 1 NFE.
+    "trailing"               T - 1 - round(j T / K): [99] at K = 1, [99, 49] at K = 2; the first evaluation sees
+                             the level its input was drawn at, but DP's a1_hat there divides by sqrt(abar_99) =
+                             5e-4, and its samples stay as poor at 10 NFEs as at 1.
+On LASA (RESULTS.md) leading is the better grid in 5 of the 8 (method, NFE) cells of DP and RDP-eps, trailing in
+DP's at 1 NFE and, by less, RDP-eps's at 5 and 10.
 
 DP, on the ambient coordinates taken as a Euclidean space (then Pi_M onto a curved M):
     x_k = sqrt(abar_k) a_1 + sqrt(1 - abar_k) eps,  eps ~ N(0, I),  loss ||eps_theta(x_k, k) - eps||^2;
@@ -52,11 +55,11 @@ def alphas_cumprod(n_levels=T, dtype=torch.float64):
     return torch.cumprod(1 - betas, 0)
 
 
-SPACINGS = ("trailing", "leading")  # the DDIM grids of sampling_levels
+SPACINGS = ("leading", "trailing")  # the DDIM grids of sampling_levels
 
 
-def sampling_levels(nfe, n_levels=T, spacing="trailing"):
-    """The K = nfe levels the sampler visits, noisiest first, on the "trailing" or "leading" grid."""
+def sampling_levels(nfe, n_levels=T, spacing="leading"):
+    """The K = nfe levels the sampler visits, noisiest first, on the "leading" (the default) or "trailing" grid."""
     if not 1 <= nfe <= n_levels:
         raise ValueError(f"nfe must be between 1 and {n_levels}, got {nfe}")
     if spacing == "trailing":
@@ -74,7 +77,7 @@ class RDP:
 
     n_times = 1
 
-    def __init__(self, manifold, head="x", centers=(), spacing="trailing"):
+    def __init__(self, manifold, head="x", centers=(), spacing="leading"):
         if head not in ("eps", "x"):
             raise ValueError(f"head must be 'eps' or 'x', got {head!r}")
         sampling_levels(1, spacing=spacing)  # an unknown spacing fails here, not at the first sample
@@ -158,7 +161,7 @@ class DP:
 
     n_times = 1
 
-    def __init__(self, manifold, spacing="trailing"):
+    def __init__(self, manifold, spacing="leading"):
         sampling_levels(1, spacing=spacing)
         self.manifold, self.spacing = manifold, spacing
         self.abar = alphas_cumprod()

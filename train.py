@@ -83,12 +83,12 @@ class Args:
     hemi on lasa and kitchen, as its Sec. IV)"""
     prior_scale: float = 1.0
     """standard deviation of the wrapped Gaussian prior (prior = wrapped only)"""
-    weight_velocity: bool = False
-    """rmfp-v: apply the pole weight w to the velocity head's losses too (the paper weights the endpoint head
-    only, Sec. III-B-2)"""
-    ddim_spacing: str = "trailing"
-    """rdp-eps, rdp-x, dp: the DDIM grid, trailing ([99] at 1 NFE, [99, 49] at 2) or leading (Diffusion Policy's
-    diffusers default: [0], [50, 0]); eval.py can change it"""
+    weight_velocity: bool | None = None
+    """rmfp-v: apply the pole weight w to the velocity head's losses too (default: the task's; the paper weights
+    the endpoint head only, Sec. III-B-2, which every task follows but pusht)"""
+    ddim_spacing: str = "leading"
+    """rdp-eps, rdp-x, dp: the DDIM grid, leading (Diffusion Policy's diffusers default: [0] at 1 NFE, [50, 0] at
+    2) or trailing ([99], [99, 49]); eval.py can change it"""
     seed: int = 0
     """seed of every random draw of the run"""
     out: str | None = None
@@ -121,7 +121,8 @@ def resolve(args):
     args = dataclasses.replace(
         args, data=options.data, obs=options.obs, epochs=task.epochs if args.epochs is None else args.epochs,
         lambda_semi=task.lambda_semi if args.lambda_semi is None else args.lambda_semi,
-        prior=task.prior if args.prior is None else args.prior)
+        prior=task.prior if args.prior is None else args.prior,
+        weight_velocity=task.weight_velocity if args.weight_velocity is None else args.weight_velocity)
     if args.prior not in SPHERE_PRIORS:
         raise ValueError(f"--prior must be one of {', '.join(SPHERE_PRIORS)}, got {args.prior!r}")
     if args.ddim_spacing not in SPACINGS:

@@ -6,7 +6,7 @@
   has no denominator and does not" need w); --weight-velocity applies it to RMF-v too, as this code did
   before. RMF-v is trained both ways on each character with each seed.
 - The DDIM grid of the diffusion baselines. Each of --diffusion is trained once per character (the first
-  seed) and evaluated on both grids of rdp.py: "trailing" (the default) and Diffusion Policy's "leading".
+  seed) and evaluated on both grids of rdp.py: "trailing" and Diffusion Policy's "leading" (the default).
 
 Every run is train.py at a sixth of the task's epochs with 100 warm-up steps (as lasa_table.py --quick),
 then eval.py at NFE 1, 2, 5 and 10; runs are kept and resumed as lasa_table.py's (benchmarks/runs.py).
@@ -59,7 +59,9 @@ def evaluate_leading(folder):
 
 
 def one_run(out, arm, shape, seed, epochs):
-    method, extra = {"rmfp-v": ("rmfp-v", []), "rmfp-v-weighted": ("rmfp-v", ["--weight-velocity"])}.get(arm, (arm, []))
+    # a diffusion run is trained (and first evaluated) with the trailing grid, then evaluated on the leading one
+    method, extra = {"rmfp-v": ("rmfp-v", []), "rmfp-v-weighted": ("rmfp-v", ["--weight-velocity"])}.get(
+        arm, (arm, ["--ddim-spacing", "trailing"]))
     folder = out / f"{shape}-{arm}-seed{seed}"
     options = ["--task", "lasa", "--method", method, "--data", shape, "--seed", seed, "--warmup-steps", 100, *extra]
     scores, _ = train_and_eval(folder, options, ["--nfe", *NFES], epochs)

@@ -73,6 +73,9 @@ class Task:
     prior: str = "wrapped"
     """the prior on spherical factors: wrapped, hemi or uni (manifolds.make_prior); the paper's default (Sec.
     III-C) is the wrapped Gaussian at the Frechet mean of the demonstrated actions"""
+    weight_velocity: bool = False
+    """rmfp-v: the pole weight w on the velocity head's losses too. The paper's Sec. III-B-2 weights the endpoint
+    head only, which we follow but on Push-T, where the weight measured 4 to 9 points better (RESULTS.md)"""
     expert: str = ""
     """the module that records the default demonstrations when they are missing ('' for none)"""
     holdout: bool = False

@@ -356,4 +356,5 @@ def save_figure(results, path, title):
 
 TASKS = {"pusht": envs.Task(
     "pusht", ACTION_MANIFOLD, To, Tp, Ta, EPOCHS, data=DEFAULT_DATA, obs_kinds=("state", "image"),
-    windows=training_data, evaluate=evaluate, table=table, expert="envs.pusht_expert", save_figure=save_figure)}
+    windows=training_data, evaluate=evaluate, table=table, weight_velocity=True, expert="envs.pusht_expert",
+    save_figure=save_figure)}

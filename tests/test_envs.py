@@ -61,6 +61,8 @@ def test_each_task_takes_the_papers_prior():
     stated = {"lasa": "hemi", "kitchen": "hemi"}
     for name in ("lasa", "pusht", "kitchen", "yam", "toolhang", "transport", "lerobot"):
         assert envs.load(name).prior == stated.get(name, "wrapped"), name
+        # and the pole weight on the endpoint head only (Sec. III-B-2), but on Push-T where it measured better
+        assert envs.load(name).weight_velocity == (name == "pusht"), name
 
 
 def test_nfe_table_layout():

@@ -20,16 +20,19 @@ def test_schedule_and_levels():
     torch.testing.assert_close(abar[:-1], torch.tensor([f[k + 1] / f[0] for k in range(99)], dtype=F64))
     torch.testing.assert_close(abar[-1], abar[-2] * 0.001)
     assert (abar[1:] < abar[:-1]).all() and 0.999 < abar[0] < 1
-    assert rdp.sampling_levels(1) == [99] and rdp.sampling_levels(2) == [99, 49]
-    assert rdp.sampling_levels(5) == [99, 79, 59, 39, 19] and rdp.sampling_levels(10) == list(range(99, 0, -10))
-    assert rdp.sampling_levels(100) == list(range(99, -1, -1))
+    def trailing(nfe):
+        return rdp.sampling_levels(nfe, spacing="trailing")
+
+    assert trailing(1) == [99] and trailing(2) == [99, 49]
+    assert trailing(5) == [99, 79, 59, 39, 19] and trailing(10) == list(range(99, 0, -10))
+    assert trailing(100) == list(range(99, -1, -1))
     with pytest.raises(ValueError, match="nfe"):
         rdp.sampling_levels(0)
     # "leading": diffusers' DDIMScheduler.set_timesteps (timestep_spacing "leading", steps_offset 0), written out
     for nfe in (1, 2, 3, 5, 7, 10, 100):
         step_ratio = 100 // nfe
         assert rdp.sampling_levels(nfe, spacing="leading") == [j * step_ratio for j in range(nfe)][::-1]
-    assert rdp.sampling_levels(1, spacing="leading") == [0] and rdp.sampling_levels(2, spacing="leading") == [50, 0]
+    assert rdp.sampling_levels(1) == [0] and rdp.sampling_levels(2) == [50, 0]  # the default
     with pytest.raises(ValueError, match="spacing"):
         rdp.DP(Euclidean(2), spacing="linspace")
 
@@ -116,7 +119,7 @@ def test_ddim_step_carries_one_marginal_to_the_next():
     torch.manual_seed(7)
     M, centre = Power(Sphere(2), 1), Sphere(2).proj(torch.tensor([0.0, 0.3, 1.0], dtype=F64))
     data = Sphere(2).proj(torch.tensor([[[0.9, -0.2, 0.5]]], dtype=F64))
-    method = rdp.RDP(M, "x", [centre])
+    method = rdp.RDP(M, "x", [centre], spacing="trailing")  # the grid whose first level is the prior's
     seen = []
 
     def posterior_mean(noisy, k):
@@ -145,7 +148,8 @@ def test_eps_head_converges_with_nfe_on_gaussian_data():
     mu + s (x - sqrt(abar) mu) / sqrt(abar s^2 + 1 - abar). DDIM with the exact head converges to it."""
     M, mu, s = Power(Euclidean(2), 4), torch.tensor([1.0, -2.0], dtype=F64), 0.5
     gen = torch.Generator().manual_seed(3)
-    eps_method, x_method = rdp.RDP(M, "eps"), rdp.RDP(M, "x")
+    # on the trailing grid, whose first level is the prior's (the leading grid reads the top level as a lower one)
+    eps_method, x_method = rdp.RDP(M, "eps", spacing="trailing"), rdp.RDP(M, "x", spacing="trailing")
     a0 = torch.randn(64, 4, 2, dtype=F64, generator=gen)
     top = eps_method.abar[rdp.T - 1]
     target = mu + s * (a0 - top.sqrt() * mu) / (top * s ** 2 + 1 - top).sqrt()

@@ -204,11 +204,11 @@ def test_diffusion_methods_train_and_evaluate_by_name(tmp_path, method):
     state = policy.load_checkpoint(ckpt)
     chunk = policy.policy_from_checkpoint(state)(np.zeros((3, 2, 3)) + [0.0, 0.0, 1.0], nfe=2)
     assert np.abs(np.linalg.norm(chunk, axis=-1) - 1).max() < 1e-5  # on S^2 (DP's by projection)
-    # the stock DDIM grid of Diffusion Policy, chosen at evaluation: other levels, other scores, kept apart
-    leading = evaluate.main(["--ckpt", str(ckpt), "--nfe", "1", "--threads", "1", "--ddim-spacing", "leading"])
-    assert leading[0]["dtw"] != results[0]["dtw"]
+    # the other DDIM grid, chosen at evaluation: other levels, other scores, kept apart
+    trailing = evaluate.main(["--ckpt", str(ckpt), "--nfe", "1", "--threads", "1", "--ddim-spacing", "trailing"])
+    assert trailing[0]["dtw"] != results[0]["dtw"] and state["config"]["ddim_spacing"] == "leading"
     record = json.loads(ckpt.with_name("eval.json").read_text())
-    assert record["ddim_spacing"] == "leading" and [r["nfe"] for r in record["results"]] == [1]
+    assert record["ddim_spacing"] == "trailing" and [r["nfe"] for r in record["results"]] == [1]
 
 
 @pytest.mark.parametrize("name", ["SIGINT", "SIGTERM"])
