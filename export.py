@@ -165,6 +165,9 @@ def onnx_session(path, threads=0):
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
+    # Idle worker threads sleep instead of spinning: spinning ones take the cores from whatever runs next (the
+    # control loop, PyTorch), which on 2 cores made the next PyTorch forward 2 to 3 times slower.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
