@@ -15,9 +15,9 @@ file's metadata, exactly as Policy does, and answers policy(obs, nfe, generator)
 eta = 0 for RDP and DP), so the K evaluations are unrolled into the graph, K copies of the network's operators
 on shared weights (K = 1, the default, is RMFP's policy). A sampler that cannot be traced into one graph, one
 that branches in Python on the values of its tensors, is refused with the reason and the line that branches
-(today Sphere.log's test for the cut locus, which the x1 head's jumps before the last and RDP on spheres call;
-the 1-NFE policies of both heads, RFM, RMF-v at any NFE and DP export). The ONNX model records the checkpoint's
-method, manifold, prior, horizons and cameras, and the NFE, in its metadata ("rmfp" key, JSON).
+(none of this project's today: Sphere.log skips its value test while a graph is traced). The ONNX model
+records the checkpoint's method, manifold, prior, horizons and cameras, and the NFE, in its metadata ("rmfp"
+key, JSON).
 
 Exports: Args, PolicyGraph, metadata, example_observation, export_policy, onnx_session, OnnxPolicy, main.
 """

@@ -162,9 +162,10 @@ class Sphere(Manifold):
         theta = torch.atan2(sin, cos)
         # At the cut locus (y = -x up to rounding) u is rounding noise, possibly along x, and every direction is a
         # geodesic: we take that of the first axis, or of the second where x is near the first. Checking first
-        # saves a third of Log's time on a CPU; on a GPU the check would wait for the device.
+        # saves a third of Log's time on a CPU; on a GPU the check would wait for the device, and a graph being
+        # traced (torch.compile, torch.export, ONNX) cannot branch on a value.
         cut = (sin <= torch.finfo(x.dtype).eps) & (cos < 0)
-        if x.device.type != "cpu" or cut.any():
+        if x.device.type != "cpu" or torch.compiler.is_compiling() or cut.any():
             near_first = x[..., :1].abs() > 0.7  # then |x_1| < 0.72: the second axis is 44 degrees or more from x
             x_axis = torch.where(near_first, x[..., 1:2], x[..., :1])  # <x, axis>; |Pi_x(axis)|^2 = 1 - x_axis^2
             eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)

@@ -66,6 +66,7 @@ def test_export_command_on_a_trained_lasa_run_matches_the_policy(tmp_path):
     ("pusht", Sphere(2), 20, None, "rmfp-x1", 1),
     ("kitchen", KITCHEN, 60, None, "rmfp-x1", 1),
     ("cameras", Euclidean(7), 7, {"front": (16, 16), "wrist": (16, 24)}, "rmfp-x1", 1),
+    ("lasa-nfe2", Sphere(2), 3, None, "rmfp-x1", 2),  # a jump through Sphere.log, with its cut-locus fallback
 ])
 def test_exported_graph_matches_the_policy(tmp_path, name, action, obs_dim, cameras, method, nfe):
     policy, meta = tiny_policy(action, obs_dim, method, cameras)
