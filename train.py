@@ -338,6 +338,7 @@ def main(argv=None):
                     break
     bar.close()
     if world > 1:
+        torch.distributed.barrier()  # no process tears the group down while another still talks to it
         torch.distributed.destroy_process_group()
     if rank == 0 and stopped:
         again = shlex.join(["python", "train.py", *[a for a in argv if a != "--resume"], "--resume"])
