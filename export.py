@@ -35,7 +35,8 @@ import torch
 
 import cli
 from checkpoint import find_checkpoint, load_checkpoint
-from manifolds import Power, make_prior, manifold_from_repr
+from manifolds import Power, manifold_from_repr
+from priors import make_prior
 from policy import make_method, policy_from_checkpoint
 
 OPSET = 18  # GroupNormalization and Mish are single operators from opset 18 on

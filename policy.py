@@ -20,7 +20,8 @@ import rdp
 import rfmp
 import rmfp
 from checkpoint import load_checkpoint, save_checkpoint  # noqa: F401 (exported)
-from manifolds import Power, make_prior, manifold_from_repr
+from manifolds import Power, manifold_from_repr
+from priors import make_prior
 from nets import PolicyNet, StateEncoder, VisionEncoder
 
 

@@ -42,7 +42,8 @@ import math
 
 import torch
 
-from manifolds import Euclidean, Power, Product, Sphere, as_time, make_prior
+from manifolds import Euclidean, Power, Product, Sphere, as_time
+from priors import make_prior
 
 T = 100
 
@@ -73,7 +74,7 @@ class RDP:
     """Riemannian Diffusion Policy with the noise head ("eps") or the clean-chunk head ("x").
 
     `centers`: the reference point of each spherical factor of the action manifold, in order
-    (manifolds.sphere_means of the demonstrated actions)."""
+    (priors.sphere_means of the demonstrated actions)."""
 
     n_times = 1
 

@@ -26,7 +26,8 @@ from tqdm import tqdm
 
 import cli
 import envs
-from manifolds import SPHERE_PRIORS, Power, make_prior, sphere_means
+from manifolds import Power
+from priors import SPHERE_PRIORS, make_prior, sphere_means
 from checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from policy import METHODS, Normalizer, as_observation, build_net, make_method, select
 from rdp import SPACINGS

@@ -27,7 +27,8 @@ import torch
 from tqdm import tqdm
 
 import cli
-from manifolds import Euclidean, Power, Product, Sphere, make_prior
+from manifolds import Euclidean, Power, Product, Sphere
+from priors import make_prior
 from policy import METHODS, PAPER_NAMES, Normalizer, Policy, as_observation, build_net, make_method
 from train import NetArgs
 

@@ -15,7 +15,8 @@ import torch
 
 
 import cli
-from manifolds import Power, Sphere, make_prior
+from manifolds import Power, Sphere
+from priors import make_prior
 from policy import METHODS, PAPER_NAMES, build_net, make_method
 from train import NetArgs
 

@@ -71,7 +71,7 @@ class Task:
     lambda_semi: float = 1.0
     """the weight of L_semi in Eq. (12) (Sec. III-C: 5 on spherical LASA, 1 elsewhere)"""
     prior: str = "wrapped"
-    """the prior on spherical factors: wrapped, hemi or uni (manifolds.make_prior); the paper's default (Sec.
+    """the prior on spherical factors: wrapped, hemi or uni (priors.make_prior); the paper's default (Sec.
     III-C) is the wrapped Gaussian at the Frechet mean of the demonstrated actions"""
     weight_velocity: bool = False
     """rmfp-v: the pole weight w on the velocity head's losses too. The paper's Sec. III-B-2 weights the endpoint

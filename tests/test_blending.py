@@ -5,7 +5,8 @@ import pytest
 import torch
 
 import blending
-from manifolds import Euclidean, Power, Product, Sphere, make_prior
+from manifolds import Euclidean, Power, Product, Sphere
+from priors import make_prior
 from policy import Normalizer, Policy, build_net, make_method
 
 KITCHEN = Product(Euclidean(3), Sphere(3), Euclidean(2))

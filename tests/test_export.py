@@ -9,7 +9,8 @@ pytest.importorskip("onnxscript")
 
 import export  # noqa: E402
 from conftest import TINY, run  # noqa: E402
-from manifolds import Euclidean, Power, Product, Sphere, make_prior  # noqa: E402
+from manifolds import Euclidean, Power, Product, Sphere  # noqa: E402
+from priors import make_prior  # noqa: E402
 from policy import Normalizer, Policy, build_net, make_method  # noqa: E402
 
 KITCHEN = Product(Euclidean(3), Sphere(3), Euclidean(2))

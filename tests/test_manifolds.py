@@ -7,8 +7,8 @@ import torch
 from analytic import random_point, random_tangent
 from conftest import run
 
-from manifolds import (Euclidean, Power, Product, Sphere, StandardGaussian, UniformHemisphere, UniformSphere,
-                       WrappedGaussian, flip_to_hemisphere, frechet_mean, make_prior, pin_sign)
+from manifolds import Euclidean, Power, Product, Sphere, flip_to_hemisphere, frechet_mean, pin_sign
+from priors import StandardGaussian, UniformHemisphere, UniformSphere, WrappedGaussian, make_prior
 
 KITCHEN = Product(Euclidean(3), Sphere(3), Euclidean(2))
 MANIFOLDS = [Euclidean(3), Sphere(2), Sphere(3), KITCHEN, Power(Sphere(2), 4), Power(KITCHEN, 3)]

@@ -204,7 +204,8 @@ SAFE_POSE = [0.4, 0.8, 0.8, 0.1, 0.1, 0.1, 0.7]  # a pose inside the arm's limit
 def reaching_policy():
     """An RMF-x1 policy on R^7 whose network answers SAFE_POSE at every step (its last layer: weights 0, bias the
     pose), so that the arm's safety layer passes every target; state observations (the 7 joint numbers)."""
-    from manifolds import Euclidean, Power, make_prior
+    from manifolds import Euclidean, Power
+    from priors import make_prior
     from policy import Normalizer, build_net, make_method
     torch.manual_seed(0)
     action = Euclidean(7)
