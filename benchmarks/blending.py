@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 import cli
 import envs
-from blending import ChunkExecutor
+from deploy.blending import ChunkExecutor
 from checkpoint import load_checkpoint
 from manifolds import manifold_from_repr
 from policy import PAPER_NAMES, policy_from_checkpoint

@@ -176,7 +176,7 @@ def check_lasa(args, out):
         scores = task.evaluate(lambda obs: on_device(obs, 1, generator), options)
     if not abs(scores["dtw"] - dtw_cpu) <= 1e-3 + 1e-2 * dtw_cpu:
         raise CheckFailed(f"rollouts on {args.device}: DTW {scores['dtw']:.4f}, eval.py on the CPU {dtw_cpu:.4f}")
-    from export import example_observation
+    from deploy.export import example_observation
 
     worst = parity(on_cpu, on_device, example_observation(on_cpu, batch=8))
     return passed(f"{checkpoint['step']} steps at {speed:.0f} step/s, loss {loss_text(losses)}; DTW "
@@ -213,7 +213,7 @@ def check_toolhang(args, out):
     folder, losses, speed = train("toolhang", args, out, ["--task", "toolhang", "--data", str(data), "--epochs",
                                                           str(epochs), "--max-steps", str(args.steps)])
     checkpoint, on_cpu, on_device = checkpoint_policies(folder, args.device)
-    from export import example_observation
+    from deploy.export import example_observation
 
     worst = parity(on_cpu, on_device, example_observation(on_cpu, batch=8))
     return passed(f"{checkpoint['step']} steps at {speed:.0f} step/s on synthetic data, loss {loss_text(losses)}; "

@@ -3,7 +3,7 @@
     python -m benchmarks.kitchen_table [--methods rfmp rmfp-x1 ...] [--priors uni hemi] [--episodes 50]
                                        [--epochs N] [--out runs/kitchen_table] [-- extra train.py options]
 
-Generates the expert demonstrations if the dataset file is missing (python -m envs.kitchen_expert), trains each
+Generates the expert demonstrations if the dataset file is missing (python -m envs.experts.kitchen), trains each
 method on them with train.py (seeded; finished runs are kept, unfinished ones resume from their
 checkpoint), the flow methods (rfmp, rmfp-v, rmfp-x1) once per prior on S^3 (-uni, -hemi) and the
 diffusion ones once (they draw from their forward process's terminal law), evaluates every run with
@@ -25,7 +25,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 import cli
 from envs import kitchen
-from envs.kitchen_expert import expert_episode, generate
+from envs.experts.kitchen import expert_episode, generate
 from policy import PAPER_NAMES
 from benchmarks.runs import train_and_eval
 

@@ -7,7 +7,7 @@ A chunk is the whole policy call: an observation stack in (numpy), normalisation
 sampler's start, `nfe` network evaluations and the manifold maps, an action chunk on the manifold out
 (numpy). The bare forward is one call of the same network (encoder and UNet) on tensors already in place.
 --compile and --onnx add, at NFE 1 and in the same rounds, the policy with its network under torch.compile
-and the whole policy exported as one ONNX graph (export.py) under onnxruntime with as many threads. Medians over
+and the whole policy exported as one ONNX graph (deploy/export.py) under onnxruntime with as many threads. Medians over
 --repeats rounds, all in one run: a round times the bare forward and every NFE of one method in turn,
 and the methods take turns in 20 blocks of rounds, so that drift of the machine hits all alike. Weights are random (latency does not depend on them).
 --device cuda runs the policy (Policy.to) and the bare forward on the GPU; a timed call ends with
@@ -81,7 +81,7 @@ def interleaved_medians_ms(groups, repeats, blocks=20, warmup=2):
 
 
 def build(setting, method_name, horizon=16, obs_horizon=2, device="cpu"):
-    """(policy of random weights on `device`, observation (numpy, batch 1), export.py's metadata of it)."""
+    """(policy of random weights on `device`, observation (numpy, batch 1), deploy/export.py's metadata of it)."""
     action, obs_dim, widths, cameras = SETTINGS[setting]
     centers = [Sphere(f.dim).proj(torch.ones(f.ambient_dim)) for f in getattr(action, "factors", (action,))
                if isinstance(f, Sphere)]
@@ -122,8 +122,8 @@ def bare_forward(policy, obs):
 
 
 def exported(policy, meta, folder, threads):
-    """The policy as one ONNX graph under onnxruntime (export.py), called as Policy."""
-    import export
+    """The policy as one ONNX graph under onnxruntime (deploy/export.py), called as Policy."""
+    from deploy import export
 
     path = export.export_policy(policy, pathlib.Path(folder) / f"{meta['method']}.onnx", 1, meta)
     return export.OnnxPolicy(path, threads)

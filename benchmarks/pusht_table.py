@@ -5,7 +5,7 @@
 Trains rdp-eps, rdp-x, rfmp, rmfp-v and rmfp-x1 with train.py (seeded; finished runs are kept and unfinished
 ones resume from their checkpoint) on Diffusion Policy's 206 human demonstrations, pusht_cchi_v7_replay.zarr,
 where ../shared/data/pusht holds them (or --data names them), else on the scripted expert's (generated if
-missing, python -m envs.pusht_expert); evaluates every run with eval.py on the 50 evaluation episodes and
+missing, python -m envs.experts.pusht); evaluates every run with eval.py on the 50 evaluation episodes and
 prints the table beside the paper's numbers, with our scripted expert's coverage score on the same
 episodes below. Runs go to parallel processes of one torch thread each. Writes
 table.json to the output folder. --quick trains each run for a fifth of the default budget; extra
@@ -25,7 +25,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 import cli
 from envs import pusht
-from envs.pusht_expert import expert_episode, generate
+from envs.experts.pusht import expert_episode, generate
 from policy import PAPER_NAMES
 from benchmarks.runs import train_and_eval
 

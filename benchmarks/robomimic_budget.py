@@ -5,7 +5,7 @@ training steps, for RMF-v and RFM, beside the paper's values (its Tables IV and 
         [--methods rmfp-v rfmp] [--nfe 1 10] [--out runs/<task>_budget] [-- extra train.py options]
 
 Each (method, epochs) pair is one run of train.py on the task's default demonstrations (recorded by the scripted
-expert on first use, envs/robomimic_expert.py), with its own cosine schedule run to the end, then eval.py on the
+expert on first use, envs/experts/robomimic.py), with its own cosine schedule run to the end, then eval.py on the
 evaluation episodes (seeds 100000 + i, 700 steps); finished runs are kept and unfinished ones resume
 (benchmarks/runs.py). Prints the table, writes budget.json and budget.png (success and stages against steps, the
 paper's values as dashed lines) to the output folder.
@@ -91,7 +91,7 @@ def main(argv=None):
     data = ROOT / (args.data or robomimic.default_data(args.task))
     start = time.time()
     if not data.exists():
-        from envs.robomimic_expert import generate
+        from envs.experts.robomimic import generate
         generate(args.task, data)
     out = ROOT / (args.out or f"runs/{args.task}_budget")
     jobs = [(m, e) for e in sorted(args.epochs, reverse=True) for m in args.methods]  # the longest first

@@ -4,7 +4,7 @@ and the same table on Lift and Can, which the paper does not report, as the chec
     python -m benchmarks.robomimic_table --task transport|toolhang|lift|can [--episodes 50] [--demos N] [--jobs N]
         [--out runs/<task>_table] [-- extra train.py options]
 
-Records the scripted expert's demonstrations if the dataset file is missing (python -m envs.robomimic_expert; --data
+Records the scripted expert's demonstrations if the dataset file is missing (python -m envs.experts.robomimic; --data
 takes robomimic's own hdf5 instead), trains dp, rfmp, rmfp-v and rmfp-x1 on them with train.py (seeded; finished
 runs are kept, unfinished ones resume), evaluates every run with eval.py on the evaluation episodes (seeds
 100000 + i, the task's horizon: 400 steps on Lift and Can, 700 on the others) and prints the table beside the paper's numbers, with the expert's success rate on its
@@ -49,7 +49,7 @@ class Args:
     data: str = ""
     """demonstrations, robomimic hdf5; default data/<task>_expert.hdf5, recorded by the expert if missing"""
     demos: int = 0
-    """expert episodes to record when the dataset file is missing (0: the expert's default, envs.robomimic_expert)"""
+    """expert episodes to record when the dataset file is missing (0: the expert's default, envs.experts.robomimic)"""
     seed: int = 0
     """seed of every run"""
     epochs: int = 0
@@ -102,7 +102,7 @@ def main(argv=None):
     data = ROOT / (args.data or robomimic.default_data(args.task))
     start = time.time()
     if not data.exists():
-        from envs.robomimic_expert import generate
+        from envs.experts.robomimic import generate
         generate(args.task, data, episodes=args.demos or None)
     out = ROOT / (args.out or f"runs/{args.task}_table")
     order = sorted(args.methods, key=lambda m: not m.startswith("rmfp"))  # the slowest runs first

@@ -9,7 +9,7 @@
 
 Every env module defines TASKS, a {name: Task} dict; `load(name)` imports only the module of that task, so
 that one benchmark's simulator is not needed by another. A task's default demonstrations, when missing,
-are recorded on first use by its scripted expert (`task.expert`, a module run as python -m envs.X_expert).
+are recorded on first use by its scripted expert (`task.expert`, a module of envs/experts/, run as python -m envs.experts.X).
 The shared pieces of the env modules live here too: `windows` (the training windows of episodes) and
 `nfe_table` (the layout of the paper's tables, one column group per NFE).
 """

@@ -32,7 +32,7 @@ Demonstrations: `load_minari` reads minari's `main_data.hdf5` (episode_N/{observ
 actions, rewards, terminations, truncations}); `load_d4rl` reads D4RL's flat kitchen hdf5 (observations
 (N, 60), actions (N, 9), terminals, and timeouts where present). Both keep joint space from the file and make
 each step's action the end-effector pose that forward kinematics gives for the next step's joints (and its fingers).
-`python -m envs.kitchen_expert` generates our own, written in the same minari layout; the default --data,
+`python -m envs.experts.kitchen` generates our own, written in the same minari layout; the default --data,
 data/kitchen_expert.hdf5, is recorded on first use.
 
 Exports: TASKS (the "kitchen" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, SUBTASKS, to_action, from_action, pin_quaternions,
@@ -210,7 +210,7 @@ def load_demonstrations(path):
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no Franka Kitchen demonstrations at {path}; generate them with "
-                                f"python -m envs.kitchen_expert --out {path}")
+                                f"python -m envs.experts.kitchen --out {path}")
     try:
         with h5py.File(path, "r") as h5:
             flat = "observations" in h5 and not isinstance(h5["observations"], h5py.Group)
@@ -262,4 +262,4 @@ def table(name, results):
 
 TASKS = {"kitchen": envs.Task(
     "kitchen", ACTION_MANIFOLD, To, Tp, Ta, EPOCHS, data=DEFAULT_DATA, obs_kinds=("state",), windows=training_data,
-    evaluate=evaluate, table=table, prior="hemi", expert="envs.kitchen_expert")}  # Table III's -uni and -hemi rows
+    evaluate=evaluate, table=table, prior="hemi", expert="envs.experts.kitchen")}  # Table III's -uni and -hemi rows

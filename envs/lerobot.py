@@ -8,45 +8,27 @@ envs/kitchen.py (Sec. III-C). --obs state feeds observation.state; --obs cameras
 video feature, decoded with PyAV at the size it was recorded at, under the name that follows
 observation.images. or observation. (dots made underscores). To = 2, Tp = 16, Ta = 8, as on the arm.
 
-The layout read, every path from meta/info.json's templates (LeRobot's own names; v3.0 first):
-
-    meta/info.json      codebase_version, fps, chunks_size, data_path, video_path,
-                        features {name: {dtype, shape, names}} with action, observation.state and the videos
-    meta/episodes/chunk-CCC/file-FFF.parquet   a row per episode: episode_index, length, data/chunk_index,
-                        data/file_index, dataset_from_index, dataset_to_index, and per video feature K
-                        videos/K/chunk_index, videos/K/file_index, videos/K/from_timestamp
-    data/chunk-CCC/file-FFF.parquet            a row per frame: action, observation.state (lists of floats),
-                        timestamp, frame_index, episode_index, index, task_index; episodes share files
-    videos/K/chunk-CCC/file-FFF.mp4            camera K, episodes one after another: the frame of a row is the
-                        one shown at from_timestamp + timestamp (to LeRobot's tolerance, 1e-4 s)
-    v2.1: meta/episodes.jsonl (episode_index, length) and a parquet and an mp4 per episode at data_path and
-                        video_path (episode_chunk = episode_index // chunks_size), each video from 0 s.
+The format (meta/info.json, the parquet files, the videos) is read by envs/lerobot_format.py.
 
 `evaluate` scores open loop on the last --holdout episodes, as envs/yam.py: at every Ta-th step a chunk from
 the recorded observations, against the recorded actions: the mean |error| of the Euclidean coordinates (the
 dataset's units) and the mean geodesic distance of the spherical blocks (rad; up to sign for quaternions).
 
 Exports: TASKS (the "lerobot" Task: its action manifold, action_manifold(options), is named in --data),
-To, Tp, Ta, parse_data, parse_manifold, read_info, load_episodes, camera_name, pin_quaternions, training_data,
+To, Tp, Ta, parse_data, parse_manifold, pin_quaternions, training_data,
 evaluate, table.
 """
-import json
 import pathlib
 
-import av
 import numpy as np
-import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
 import torch
 
 import envs
+from envs.lerobot_format import feature, load_episodes, read_info
 from manifolds import Euclidean, Product, Sphere, flip_to_hemisphere, pin_sign
 
 To, Tp, Ta = 2, 16, 8
 EPOCHS = 50  # untuned, as the arm's
-TOLERANCE_S = 1e-4  # LeRobot's default tolerance between a row's timestamp and its video frame
-IMAGE_PREFIX = "observation.images."
 
 
 def parse_data(data):
@@ -76,190 +58,6 @@ def parse_manifold(spec, dim, where):
     if start != dim:
         raise ValueError(f"{where}: action={spec} has {start} coordinates, the action feature {dim}")
     return (factors[0] if len(factors) == 1 else Product(*factors)), blocks
-
-
-def read_info(folder):
-    """meta/info.json of a LeRobot dataset, its version checked."""
-    path = pathlib.Path(folder) / "meta" / "info.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file; --data must be a LeRobot dataset folder (meta/info.json, "
-                                "data/, videos/)")
-    try:
-        info = json.loads(path.read_text())
-    except ValueError as error:
-        raise ValueError(f"{path} is not JSON: {error}") from None
-    version = str(info.get("codebase_version", ""))
-    if not version.startswith(("v3.", "v2.")):
-        raise ValueError(f"{path}: codebase_version {version!r}; LeRobot datasets v2.1 and v3.0 are read")
-    for key in ("fps", "features", "data_path"):
-        if key not in info:
-            raise ValueError(f"{path} has no {key!r}")
-    return info
-
-
-def _feature(info, folder, name):
-    feature = info["features"].get(name)
-    if feature is None:
-        raise ValueError(f"{folder}/meta/info.json has no feature {name!r} (it has {', '.join(info['features'])})")
-    return feature
-
-
-def _episode_rows(folder, info):
-    """One dict per episode: episode_index, length and, in v3, the columns that locate its rows and frames."""
-    if info["codebase_version"].startswith("v2."):
-        path = folder / "meta" / "episodes.jsonl"
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such file (a v2.1 dataset lists its episodes there)")
-        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    paths = sorted((folder / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
-    if not paths:
-        raise FileNotFoundError(f"{folder}/meta/episodes/ has no chunk-*/file-*.parquet")
-    rows = []
-    for path in paths:
-        table = _read_parquet(path)
-        rows += [{k: v for k, v in row.items() if not k.startswith("stats/")} for row in table.to_pylist()]
-    return sorted(rows, key=lambda row: row["episode_index"])
-
-
-def _read_parquet(path, columns=None):
-    try:
-        return pq.read_table(path, columns=columns)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no such file") from None
-    except Exception as error:  # a missing column is a KeyError or ArrowInvalid, a broken file ArrowInvalid
-        raise ValueError(f"{path} cannot be read{' with columns ' + ', '.join(columns) if columns else ''}: "
-                         f"{error}") from None
-
-
-def _vectors(table, name, shape, path):
-    """A column of (nested) lists or of scalars -> (rows, *shape) float64, every row's length checked."""
-    if name not in table.column_names:
-        raise ValueError(f"{path} has no column for the feature {name!r}")
-    values, lengths = table.column(name).combine_chunks(), []
-    while pa.types.is_list(values.type) or pa.types.is_large_list(values.type) or \
-            pa.types.is_fixed_size_list(values.type):
-        found = set(pc.list_value_length(values).to_pylist())
-        lengths.append(found.pop() if len(found) == 1 else sorted(found))
-        values = values.flatten()
-    if lengths != list(shape) and not (not lengths and list(shape) in ([], [1])):
-        raise ValueError(f"{path}: the rows of the feature {name!r} have lengths {lengths}, meta/info.json gives it "
-                         f"the shape {list(shape)}")
-    return np.asarray(values.to_numpy(zero_copy_only=False), float).reshape(len(table), *shape)
-
-
-def _decode(path, name):
-    """All frames of an mp4 -> (times (F,) s, frames (F, H, W, 3) uint8)."""
-    try:
-        with av.open(str(path)) as container:
-            stream = container.streams.video[0]
-            times, frames = [], []
-            for frame in container.decode(stream):
-                times.append(float(frame.pts * stream.time_base))
-                frames.append(frame.to_ndarray(format="rgb24"))
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no such file (the video of the feature {name!r})") from None
-    except Exception as error:
-        raise ValueError(f"{path}: the video of the feature {name!r} cannot be decoded: {error}") from None
-    if not frames:
-        raise ValueError(f"{path}: the video of the feature {name!r} has no frame")
-    return np.array(times), np.stack(frames)
-
-
-def _frames_at(decoded, wanted, path, name):
-    """The decoded frames shown at the times `wanted` (s), each within TOLERANCE_S of one."""
-    times, frames = decoded
-    order = np.argsort(times)
-    times, frames = times[order], frames[order]
-    after = np.clip(np.searchsorted(times, wanted), 0, len(times) - 1)
-    before = np.clip(after - 1, 0, None)
-    nearest = np.where(np.abs(times[before] - wanted) < np.abs(times[after] - wanted), before, after)
-    off = np.abs(times[nearest] - wanted)
-    if off.max() > TOLERANCE_S:
-        k = int(np.argmax(off > TOLERANCE_S))
-        raise ValueError(f"{path}: the feature {name!r} has no frame at {wanted[k]:.4f} s (the nearest is "
-                         f"{times[nearest[k]]:.4f} s); the video and the data's timestamps disagree")
-    return frames[nearest]
-
-
-def camera_name(feature):
-    """observation.images.front -> front, observation.image -> image: the name train.py's encoder gives the camera
-    (a network's module names take no dots)."""
-    for prefix in (IMAGE_PREFIX, "observation."):
-        if feature.startswith(prefix):
-            return feature[len(prefix):].replace(".", "_")
-    return feature.replace(".", "_")
-
-
-def load_episodes(folder, cameras=True):
-    """(info, episodes) of a LeRobot dataset: each episode {"action": (T, D), "state": (T, d), camera: (T, H, W,
-    3) uint8 for each video feature when cameras}, every length and shape checked against meta/info.json."""
-    folder = pathlib.Path(folder)
-    info = read_info(folder)
-    action_shape = tuple(_feature(info, folder, "action")["shape"])
-    state_shape = tuple(_feature(info, folder, "observation.state")["shape"])
-    videos = [k for k, f in info["features"].items() if f.get("dtype") == "video"] if cameras else []
-    v2 = info["codebase_version"].startswith("v2.")
-    chunks_size = info.get("chunks_size", 1000)
-    columns = ["action", "observation.state", "timestamp", "episode_index"]
-    tables, decoded, episodes = {}, {}, []
-    for row in _episode_rows(folder, info):
-        index, length = int(row["episode_index"]), int(row["length"])
-        if v2:
-            where = {"episode_chunk": index // chunks_size, "episode_index": index}
-            path, start = folder / info["data_path"].format(**where), 0
-        else:
-            path = folder / info["data_path"].format(chunk_index=row["data/chunk_index"],
-                                                     file_index=row["data/file_index"])
-            start = int(row["dataset_from_index"])
-        if path not in tables:  # v3 locates an episode's rows by their global index, from the file's first
-            table = _read_parquet(path, columns if v2 else [*columns, "index"])
-            tables[path] = table, 0 if v2 else int(table.column("index").to_numpy().min())
-        table, first = tables[path]
-        rows = table.slice(max(start - first, 0), length)
-        episode_column = rows.column("episode_index").to_numpy()
-        if len(rows) != length or (episode_column != index).any():
-            raise ValueError(f"{path}: episode {index} should have {length} rows from index {start} (meta/episodes), "
-                             f"found {int((episode_column == index).sum())}; the lengths do not match")
-        episode = {"action": _vectors(rows, "action", action_shape, path).reshape(length, -1),
-                   "state": _vectors(rows, "observation.state", state_shape, path).reshape(length, -1)}
-        timestamps = rows.column("timestamp").to_numpy().astype(float)
-        for key in videos:
-            if v2:
-                video = folder / info["video_path"].format(episode_chunk=index // chunks_size, video_key=key,
-                                                           episode_index=index)
-                origin = 0.0
-            else:
-                if f"videos/{key}/chunk_index" not in row:
-                    raise ValueError(f"{folder}/meta/episodes has no videos/{key}/chunk_index for the feature {key!r}")
-                video = folder / info["video_path"].format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
-                                                           file_index=row[f"videos/{key}/file_index"])
-                origin = float(row[f"videos/{key}/from_timestamp"])
-            if video not in decoded:
-                decoded[video] = _decode(video, key)
-            frames = _frames_at(decoded[video], origin + timestamps, video, key)
-            expected = _image_shape(info["features"][key])
-            if expected is not None and frames.shape[1:] != expected:
-                raise ValueError(f"{video}: the feature {key!r} has frames {frames.shape[1:]}, meta/info.json says "
-                                 f"{expected}")
-            episode[camera_name(key)] = frames
-        for key in ("action", "state"):
-            if not np.isfinite(episode[key]).all():
-                raise ValueError(f"{path}: episode {index}: the feature {'observation.' * (key == 'state') + key!r} "
-                                 "is not finite")
-        episodes.append(episode)
-    if not episodes:
-        raise ValueError(f"{folder} has no episode")
-    return info, episodes
-
-
-def _image_shape(feature):
-    """(H, W, 3) of a video feature from its shape and names (channels may come first), or None if unsaid."""
-    shape, names = list(feature.get("shape", [])), feature.get("names") or []
-    if len(shape) != 3:
-        return None
-    if names and names[0] in ("channel", "channels"):
-        shape = shape[1:] + shape[:1]
-    return tuple(shape)
 
 
 def pin_quaternions(actions, blocks, mean=None):
@@ -371,7 +169,7 @@ def action_manifold(options):
     """The action manifold that --data names (DIR#action=SPEC), from meta/info.json's action shape alone."""
     folder, spec = parse_data(options.data)
     info = read_info(folder)
-    return parse_manifold(spec, _feature(info, folder, "action")["shape"][0], f"--data {options.data}")[0]
+    return parse_manifold(spec, feature(info, folder, "action")["shape"][0], f"--data {options.data}")[0]
 
 
 class LeRobotTask(envs.Task):

@@ -45,7 +45,7 @@ max_steps 300): 50 episodes from seeds 100000 + i, at most 300 steps each; an ep
 Demonstrations live in one layout, Diffusion Policy's replay buffer: data/state (N, 5) = agent x, y,
 block x, y, angle; data/action (N, 2) the commanded target; data/keypoint (N, 9, 2); meta/episode_ends.
 `load_replay` reads their pusht_cchi_v7_replay.zarr (the 206 human demonstrations the paper trains on:
-a zarr folder, or the same zipped as .zarr.zip) or our scripted expert's .npz (python -m envs.pusht_expert
+a zarr folder, or the same zipped as .zarr.zip) or our scripted expert's .npz (python -m envs.experts.pusht
 writes it; the default --data, data/pusht_expert.npz, the offline fallback, is recorded on first use).
 
 Exports: TASKS (the "pusht" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, GOAL_POSE, to_sphere, to_plane, tee_polygon,
@@ -242,7 +242,7 @@ def load_replay(path):
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no Push-T demonstrations at {path}; generate them with "
-                                f"python -m envs.pusht_expert --out {path}")
+                                f"python -m envs.experts.pusht --out {path}")
     if path.is_dir() or path.suffix == ".zip":  # a zarr folder, or a zarr zipped (Diffusion Policy's .zarr.zip)
         import zarr
         store = zarr.storage.ZipStore(path, mode="r", read_only=True) if path.suffix == ".zip" else str(path)
@@ -356,5 +356,5 @@ def save_figure(results, path, title):
 
 TASKS = {"pusht": envs.Task(
     "pusht", ACTION_MANIFOLD, To, Tp, Ta, EPOCHS, data=DEFAULT_DATA, obs_kinds=("state", "image"),
-    windows=training_data, evaluate=evaluate, table=table, weight_velocity=True, expert="envs.pusht_expert",
+    windows=training_data, evaluate=evaluate, table=table, weight_velocity=True, expert="envs.experts.pusht",
     save_figure=save_figure)}

@@ -37,7 +37,7 @@ attributes `num_samples` and `model_file` (the episode's MJCF XML, which robomim
 states) and datasets obs/<key>, next_obs/<key>, actions (T, D), rewards (T,), dones (T,), states (T, S) (MuJoCo's
 flattened state); `mask/train` and `mask/valid`, the demo names (byte strings) of robomimic's 90/10 split (its
 split_train_val.py). `load_hdf5` reads robomimic's own files (low-dim or image) and ours; `write_hdf5`
-writes ours atomically (python -m envs.robomimic_expert records the demonstrations; the default --data,
+writes ours atomically (python -m envs.experts.robomimic records the demonstrations; the default --data,
 data/<task>_expert.hdf5, is recorded on first use).
 
 Exports: TASKS (the "lift", "can", "toolhang" and "transport" Tasks), ROBOSUITE, To, Tp, Ta, EPOCHS, state_keys, camera_keys,
@@ -213,7 +213,7 @@ def load_hdf5(path, obs_keys, filter_key=None):
 
     path = pathlib.Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no robomimic dataset at {path}; record one with python -m envs.robomimic_expert "
+        raise FileNotFoundError(f"no robomimic dataset at {path}; record one with python -m envs.experts.robomimic "
                                 f"--task toolhang|transport --out {path}")
     with h5py.File(path, "r") as h5:
         if "data" not in h5:
@@ -348,4 +348,4 @@ def table(name, results):
 TASKS = {task: envs.Task(
     task, Euclidean(7 * spec["arms"]), To, Tp, Ta, EPOCHS, data=default_data(task), obs_kinds=("state", "image"),
     windows=functools.partial(training_data, task), evaluate=functools.partial(evaluate, task), table=table,
-    expert="envs.robomimic_expert") for task, spec in ROBOSUITE.items()}
+    expert="envs.experts.robomimic") for task, spec in ROBOSUITE.items()}

@@ -6,7 +6,7 @@ gripper opening, 7 numbers), and the two cameras "front" (Orbbec Femto Mega) and
 (H, W, 3) uint8 frames at the size they were recorded at; --obs state keeps the proprioception only.
 Chunks: Tp = 16 targets, the first Ta = 8 executed at the recording rate (10 Hz by default), as on Push-T.
 
-The arm cannot be rolled out here: closed-loop evaluation is running robot/deploy.py on it. `evaluate`
+The arm cannot be rolled out here: closed-loop evaluation is running deploy/arm.py on it. `evaluate`
 scores a policy open loop instead, on the last --holdout episodes of the folder (--data, default data/yam), which training then leaves
 out: at every Ta-th step of those episodes, the recorded observation stack in, a chunk out, and the mean
 absolute error of its first Ta targets against the recorded actions (joints in rad, gripper opening).
@@ -92,10 +92,10 @@ def training_data(options):
 
 
 def evaluate(policy, options):
-    """Open-loop scores on the held-out episodes (see the module docstring); the arm itself: robot/deploy.py."""
+    """Open-loop scores on the held-out episodes (see the module docstring); the arm itself: deploy/arm.py."""
     _, _, held_out = _split(options)
     if not held_out:
-        raise ValueError("the real arm is evaluated by running it: python -m robot.deploy --ckpt PATH --can can0; "
+        raise ValueError("the real arm is evaluated by running it: python -m deploy.arm --ckpt PATH --can can0; "
                          "for an open-loop score on recorded episodes, train with --holdout K")
     obs, chunks = envs.windows(*stack(held_out, options.obs), To, Tp)
     ends = np.cumsum([len(e["state"]) for e in held_out])

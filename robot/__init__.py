@@ -1,4 +1,5 @@
-"""The real arm of paper Sec. IV-C, an I2RT YAM over CAN, and everything to record on it and deploy on it.
+"""The real arm of paper Sec. IV-C, an I2RT YAM over CAN: its driver, safety layer, simulated motors, cameras and
+recording. Running a trained policy on it is deploy/'s (deploy/arm.py).
 
     damiao.py   the Damiao motors' CAN frames, both ways (MIT, special, replies, registers)
     config.py   the arm's facts and settings: joints, motors, limits, ArmConfig, ArmState, the exceptions
@@ -10,8 +11,7 @@
     lockstep.py the driver and the simulated motors on one simulated clock, and a checker of every frame sent
     cameras.py  RealSense D405, Orbbec Femto Mega, UVC (OpenCV) and fake cameras, each on a capture thread
     record.py   demonstrations from a leader arm or hand guiding, one atomic file per episode
-    deploy.py   a trained checkpoint on the arm in closed loop: python -m robot.deploy --ckpt PATH --can can0
 
-Needs the `robot` extra (python-can): pip install -e ".[robot]". robot/ knows nothing of training; deploy.py,
-its top, reads a checkpoint through policy.py as eval.py does.
+Needs the `robot` extra (python-can): pip install -e ".[robot]". robot/ imports no method, policy or exporter:
+it drives the hardware and nothing else.
 """

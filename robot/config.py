@@ -1,6 +1,6 @@
 """The YAM arm's fixed facts and settings, for its driver (robot/yam.py, which exports them too): joint names,
 motor IDs and types, joint limits, ArmConfig (a docstring per field, the command line's flags in robot.record
-and robot.deploy take theirs from it), ArmState, and the driver's exceptions.
+and deploy.arm take theirs from it), ArmState, and the driver's exceptions.
 
 Exports: NAMES, MOTOR_IDS, MOTOR_TYPES, JOINT_LIMITS, ArmConfig, ArmState, UnsafeCommand, ArmHalted, EnableRefused.
 """

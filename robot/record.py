@@ -18,7 +18,7 @@ written atomically once the episode ends, so that a crash or Ctrl-C loses at mos
 Episodes already in OUT are kept and numbered after; envs/yam.py reads the folder for train.py --task yam.
 
 --format lerobot writes LeRobot's dataset format (v3.0) instead, for train.py --task lerobot --data OUT
-(robot/lerobot_format.py, needs the lerobot extra): action and observation.state (j1..j6 and the gripper,
+(envs/lerobot_format.py, needs the lerobot extra): action and observation.state (j1..j6 and the gripper,
 as above), observation.velocity and observation.effort (the torques), observation.images.front and
 observation.images.wrist as mp4, at fps = --hz (a whole number), each episode with the --task string.
 """
@@ -118,7 +118,7 @@ def next_index(folder):
 def lerobot_writer(args):
     """The LeRobot dataset writer of --format lerobot, its features those of save_episode's steps."""
     try:
-        from robot.lerobot_format import Writer
+        from envs.lerobot_format import Writer
     except ModuleNotFoundError as missing:
         raise ModuleNotFoundError(f"--format lerobot needs {missing.name}: pip install -e \".[lerobot]\"",
                                   name=missing.name) from None

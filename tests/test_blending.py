@@ -1,10 +1,10 @@
-"""blending.py: the geodesic blend's identities (endpoints, distance fractions, the weighted Frechet mean's first-order
+"""deploy/blending.py: the geodesic blend's identities (endpoints, distance fractions, the weighted Frechet mean's first-order
 condition, linear interpolation on Euclidean factors) and ChunkExecutor's blending and choice among candidates."""
 import numpy as np
 import pytest
 import torch
 
-import blending
+from deploy import blending
 from manifolds import Euclidean, Power, Product, Sphere
 from priors import make_prior
 from policy import Normalizer, Policy, build_net, make_method

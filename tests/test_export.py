@@ -1,4 +1,4 @@
-"""export.py: the exported ONNX graph against policy.Policy on the same observations and prior draws, for the
+"""deploy/export.py: the exported ONNX graph against policy.Policy on the same observations and prior draws, for the
 LASA (S^2), Push-T (S^2), Franka Kitchen (R^3 x S^3 x R^2) and two-camera policies; the command as users type it."""
 import numpy as np
 import pytest
@@ -7,7 +7,7 @@ import torch
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
 
-import export  # noqa: E402
+from deploy import export  # noqa: E402
 from conftest import TINY, run  # noqa: E402
 from manifolds import Euclidean, Power, Product, Sphere  # noqa: E402
 from priors import make_prior  # noqa: E402
@@ -53,7 +53,7 @@ def assert_parity(policy, exported, action, nfe, batch=5):
 def test_export_command_on_a_trained_lasa_run_matches_the_policy(tmp_path):
     run("train.py", "--task", "lasa", "--data", "CShape", *TINY, "--epochs", "1", "--max-steps", "2",
         "--out", str(tmp_path / "run"))
-    out = run("export.py", "--ckpt", str(tmp_path / "run"), "--out", str(tmp_path / "lasa.onnx")).stdout
+    out = run("-m", "deploy.export", "--ckpt", str(tmp_path / "run"), "--out", str(tmp_path / "lasa.onnx")).stdout
     assert "largest difference" in out
     exported = export.OnnxPolicy(tmp_path / "lasa.onnx", threads=1)
     assert exported.meta["method"] == "rmfp-x1" and exported.meta["nfe"] == 1

@@ -1,4 +1,4 @@
-"""envs/kitchen.py, envs/kitchen_control.py and envs/kitchen_expert.py: the site Jacobian against finite differences,
+"""envs/kitchen.py, envs/kitchen_control.py and envs/experts/kitchen.py: the site Jacobian against finite differences,
 IK tracking of a reachable pose, joint limits under arbitrary commands, quaternion pinning, the D4RL and minari
 loaders on files written here, the expert and its generator's file, the evaluation loop, train/eval and Table III."""
 import json
@@ -13,7 +13,7 @@ import envs
 import policy
 from envs import kitchen
 from envs.kitchen_control import REST, PoseController, quat_conjugate, quat_multiply, rotvec
-from envs.kitchen_expert import about_axis, expert_episode, generate
+from envs.experts.kitchen import about_axis, expert_episode, generate
 from conftest import TINY, run
 
 
@@ -171,7 +171,7 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
         h5["observations"] = flat
     with pytest.raises(ValueError, match="broken.hdf5 has no 'actions'"):
         kitchen.load_demonstrations(tmp_path / "broken.hdf5")
-    with pytest.raises(FileNotFoundError, match="python -m envs.kitchen_expert --out"):
+    with pytest.raises(FileNotFoundError, match="python -m envs.experts.kitchen --out"):
         kitchen.load_demonstrations(tmp_path / "missing.hdf5")
 
 

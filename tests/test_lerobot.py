@@ -1,4 +1,4 @@
-"""envs/lerobot.py and robot/lerobot_format.py: LeRobot datasets read (v3.0 with episodes sharing files, v2.1) from a
+"""envs/lerobot.py and envs/lerobot_format.py: LeRobot datasets read (v3.0 with episodes sharing files, v2.1) from a
 layout this file writes itself with pyarrow and PyAV as LeRobot's documentation and code lay it out, the action
 manifold named in --data with quaternions pinned, bad input named by file and feature, the writer's atomic
 episodes, and record (simulated YAM) -> train -> evaluate as a user types them."""
@@ -13,7 +13,7 @@ import pyarrow.parquet as pq  # noqa: E402
 
 import envs  # noqa: E402
 from envs import lerobot  # noqa: E402
-from robot import lerobot_format  # noqa: E402
+from envs import lerobot_format  # noqa: E402
 from conftest import TINY, run  # noqa: E402
 
 FPS, SIZE = 10, (16, 16)
@@ -154,7 +154,7 @@ def v3(tmp_path_factory):
 @pytest.mark.parametrize("version", ["v3.0", "v2.1"])
 def test_episodes_frames_and_vectors_are_read_where_the_metadata_puts_them(v3, tmp_path, version):
     folder = v3 if version == "v3.0" else write_v21(tmp_path / "v21", episodes_of(LENGTHS))
-    info, episodes = lerobot.load_episodes(folder)
+    info, episodes = lerobot_format.load_episodes(folder)
     assert info["codebase_version"] == version and [len(e["action"]) for e in episodes] == list(LENGTHS)
     for e, (episode, (action, state)) in enumerate(zip(episodes, episodes_of(LENGTHS))):
         np.testing.assert_array_equal(episode["action"], action)
@@ -163,8 +163,8 @@ def test_episodes_frames_and_vectors_are_read_where_the_metadata_puts_them(v3, t
         # error (under half a step, so that no other frame would pass)
         np.testing.assert_allclose(episode["top"][:, 8, 8, 0], 20 * np.arange(len(action)), atol=9)
         np.testing.assert_allclose(episode["top"][:, 8, 8, 1], 60 * e, atol=9)
-    assert set(lerobot.load_episodes(folder, cameras=False)[1][0]) == {"action", "state"}
-    assert [lerobot.camera_name(k) for k in ("observation.images.top", "observation.image", "observation.images.a.b")] \
+    assert set(lerobot_format.load_episodes(folder, cameras=False)[1][0]) == {"action", "state"}
+    assert [lerobot_format.camera_name(k) for k in ("observation.images.top", "observation.image", "observation.images.a.b")] \
         == ["top", "image", "a_b"]
 
 
@@ -196,36 +196,36 @@ def test_bad_input_names_the_file_and_the_feature(tmp_path):
     def fresh(name):
         return write_v3(tmp_path / name, episodes_of(LENGTHS))
     with pytest.raises(FileNotFoundError, match=r"meta/info.json: no such file"):
-        lerobot.load_episodes(tmp_path / "none")
+        lerobot_format.load_episodes(tmp_path / "none")
     folder = fresh("no-state")
     info = json.loads((folder / "meta/info.json").read_text())
     del info["features"]["observation.state"]
     (folder / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match=r"info.json has no feature 'observation.state'"):
-        lerobot.load_episodes(folder)
+        lerobot_format.load_episodes(folder)
     folder = fresh("short")  # meta/episodes says 12 rows, the data file holds fewer of episode 0
     rows = pq.read_table(folder / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     rows[0]["length"], rows[0]["dataset_to_index"] = 14, 14
     pq.write_table(pa.Table.from_pylist(rows), folder / "meta/episodes/chunk-000/file-000.parquet")
     with pytest.raises(ValueError, match=r"file-000.parquet: episode 0 should have 14 rows .* do not match"):
-        lerobot.load_episodes(folder)
+        lerobot_format.load_episodes(folder)
     folder = fresh("wide")  # the data's action rows are 7 long, info.json says 8
     table = pq.read_table(folder / "data/chunk-000/file-001.parquet")
     narrow = pa.array([row[:7] for row in table.column("action").to_pylist()], pa.list_(pa.float32()))
     pq.write_table(table.set_column(0, "action", narrow), folder / "data/chunk-000/file-001.parquet")
     with pytest.raises(ValueError, match=r"file-001.parquet: the rows of the feature 'action' have lengths \[7\]"):
-        lerobot.load_episodes(folder)
+        lerobot_format.load_episodes(folder)
     folder = fresh("broken-video")
     (folder / "videos/observation.images.top/chunk-000/file-001.mp4").write_bytes(b"not an mp4")
     with pytest.raises(ValueError, match=r"file-001.mp4: the video of the feature 'observation.images.top' cannot"):
-        lerobot.load_episodes(folder)
-    assert len(lerobot.load_episodes(folder, cameras=False)[1]) == 3  # --obs state never opens it
+        lerobot_format.load_episodes(folder)
+    assert len(lerobot_format.load_episodes(folder, cameras=False)[1]) == 3  # --obs state never opens it
     folder = fresh("late")  # the second episode's video said to start later than its frames
     rows = pq.read_table(folder / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     rows[1]["videos/observation.images.top/from_timestamp"] += 0.05
     pq.write_table(pa.Table.from_pylist(rows), folder / "meta/episodes/chunk-000/file-000.parquet")
     with pytest.raises(ValueError, match=r"file-000.mp4: the feature 'observation.images.top' has no frame at 1.25"):
-        lerobot.load_episodes(folder)
+        lerobot_format.load_episodes(folder)
 
 
 def test_the_writer_round_trips_and_writes_each_episode_atomically(tmp_path, monkeypatch):
@@ -235,7 +235,7 @@ def test_the_writer_round_trips_and_writes_each_episode_atomically(tmp_path, mon
     for e, (action, state) in enumerate(made):
         writer.save_episode({"action": action, "observation.state": state,
                              "observation.images.top": frames_of(e, len(action))}, "push" if e else "pull")
-    info, episodes = lerobot.load_episodes(tmp_path)
+    info, episodes = lerobot_format.load_episodes(tmp_path)
     assert (info["total_episodes"], info["total_frames"], info["total_tasks"], info["fps"]) == (2, 11, 2, FPS)
     tasks = pq.read_table(tmp_path / "meta/tasks.parquet").to_pydict()
     assert tasks == {"task_index": [0, 1], "task": ["pull", "push"]}
@@ -256,11 +256,11 @@ def test_the_writer_round_trips_and_writes_each_episode_atomically(tmp_path, mon
     after = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file())
     assert [p for p in after if p not in before] == [
         "videos/observation.images.top/chunk-000/file-002.mp4"]  # an mp4 of no episode, whole, that the next replaces
-    assert len(lerobot.load_episodes(tmp_path)[1]) == 2 and not list(tmp_path.rglob("*.tmp"))
+    assert len(lerobot_format.load_episodes(tmp_path)[1]) == 2 and not list(tmp_path.rglob("*.tmp"))
     (tmp_path / "meta/info.json").unlink()  # as if a crash came between an episode's row and info.json
     writer.save_episode({"action": made[1][0], "observation.state": made[1][1],
                          "observation.images.top": frames_of(2, 5)}, "push")
-    info, episodes = lerobot.load_episodes(tmp_path)
+    info, episodes = lerobot_format.load_episodes(tmp_path)
     assert (info["total_episodes"], info["total_frames"], len(episodes)) == (3, 16, 3)  # rebuilt from every episode
     with pytest.raises(ValueError, match="recorded with other fps"):
         lerobot_format.Writer(tmp_path, 30, vectors, {"observation.images.top": SIZE})
@@ -283,7 +283,7 @@ def test_the_yam_records_to_lerobot_and_trains_on_it(tmp_path):
     out = run("-m", "robot.record", "--sim", "--out", str(data), "--episodes", "2", "--seconds", "2.5", "--image-size",
               "16", "16", "--rate-hz", "100", "--reply-timeout", "1.0", "--format", "lerobot", "--task", "wave").stdout
     assert "2 episodes saved" in out
-    info, episodes = lerobot.load_episodes(data)
+    info, episodes = lerobot_format.load_episodes(data)
     assert info["fps"] == 10 and info["robot_type"] == "i2rt_yam" and [len(e["state"]) for e in episodes] == [25, 25]
     assert info["features"]["action"]["names"] == ["j1", "j2", "j3", "j4", "j5", "j6", "gripper"]
     assert (np.abs(np.diff(episodes[0]["state"], axis=0)).max(0)[:6] > 1e-3).all()  # the leader moved every joint

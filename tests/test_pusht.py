@@ -1,4 +1,4 @@
-"""envs/pusht.py and envs/pusht_expert.py: coverage against hand-computed overlaps, the S^2 map, determinism,
+"""envs/pusht.py and envs/experts/pusht.py: coverage against hand-computed overlaps, the S^2 map, determinism,
 the replay loader on Diffusion Policy's layout, the generator's file, the expert, and the evaluation loop."""
 import json
 
@@ -7,7 +7,7 @@ import pytest
 
 import envs
 from envs import pusht
-from envs.pusht_expert import expert_episode, generate
+from envs.experts.pusht import expert_episode, generate
 from conftest import ROOT, TINY, run
 
 HUMAN = ROOT.parent / "shared/data/pusht/pusht_cchi_v7_replay.zarr"
@@ -115,7 +115,7 @@ def test_zarr_loader_reads_diffusion_policys_layout(tmp_path):
     broken.create_array("data/state", data=state)
     with pytest.raises(ValueError, match="broken.zarr has no 'data/action'"):
         pusht.load_replay(tmp_path / "broken.zarr")
-    with pytest.raises(FileNotFoundError, match="python -m envs.pusht_expert --out"):
+    with pytest.raises(FileNotFoundError, match="python -m envs.experts.pusht --out"):
         pusht.load_replay(tmp_path / "missing.npz")
 
 

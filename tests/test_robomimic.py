@@ -1,4 +1,4 @@
-"""envs/robomimic.py and envs/robomimic_expert.py: the tasks' Euclidean action manifolds, the hdf5 loader on robomimic's layout, the robosuite wrapper, the Transport and Tool Hang experts, training
+"""envs/robomimic.py and envs/experts/robomimic.py: the tasks' Euclidean action manifolds, the hdf5 loader on robomimic's layout, the robosuite wrapper, the Transport and Tool Hang experts, training
 and rollouts."""
 import json
 import types
@@ -108,7 +108,7 @@ def test_loader_reads_robomimics_own_layout_and_names_what_is_wrong(tmp_path):
         h5.create_group("other")
     with pytest.raises(ValueError, match="empty.hdf5 has no 'data' group"):
         robomimic.load_hdf5(tmp_path / "empty.hdf5", [])
-    with pytest.raises(FileNotFoundError, match="python -m envs.robomimic_expert"):
+    with pytest.raises(FileNotFoundError, match="python -m envs.experts.robomimic"):
         robomimic.load_hdf5(tmp_path / "missing.hdf5", [])
 
 
@@ -288,7 +288,7 @@ def test_lift_and_can_experts_succeed_and_their_actions_replay_exactly(task):
     """The experts read the hand's pose without running the simulator, so the recorded actions, executed from
     the same reset, give back the recorded states bit for bit (a forced controller update, which runs
     sim.forward() between steps, made them part at step 1)."""
-    from envs.robomimic_expert import expert_episode
+    from envs.experts.robomimic import expert_episode
 
     env = robomimic.RobomimicEnv(task)
     demo, success = expert_episode(task, 0, env=env)  # 50 (lift) and 150 (can) steps, 1 to 3 s
@@ -306,7 +306,7 @@ def test_lift_and_can_experts_succeed_and_their_actions_replay_exactly(task):
 
 
 def test_transport_expert_succeeds_on_seed_0_and_its_states_restore_the_scene(transport_env, tmp_path):
-    from envs.robomimic_expert import expert_episode
+    from envs.experts.robomimic import expert_episode
 
     demo, success = expert_episode("transport", 0, env=transport_env)
     n = len(demo["actions"])
@@ -338,7 +338,7 @@ def test_transport_expert_succeeds_on_seed_0_and_its_states_restore_the_scene(tr
 
 
 def test_tool_hang_expert_hangs_the_tool_on_seed_0():
-    from envs.robomimic_expert import expert_episode
+    from envs.experts.robomimic import expert_episode
 
     env = robomimic.RobomimicEnv("toolhang")
     demo, success = expert_episode("toolhang", 0, env=env)  # about 450 steps, 10 to 20 s
@@ -352,7 +352,7 @@ def test_tool_hang_expert_hangs_the_tool_on_seed_0():
 
 
 def test_arm_takes_a_full_rotation_target_and_keeps_its_yaw_targets():
-    from envs.robomimic_scripts import Arm, yaw_rotation
+    from envs.experts.robomimic_scripts import Arm, yaw_rotation
 
     env = robomimic.RobomimicEnv("toolhang")
     env.reset(seed=0)

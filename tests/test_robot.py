@@ -621,7 +621,7 @@ def test_episodes_are_written_atomically_and_read_back_as_training_windows(tmp_p
     np.testing.assert_allclose(state_obs, obs["state"])
     held = task.options(data=str(tmp_path), holdout=1)
     assert yam_env.training_data(held)[1].shape == (5, 16, 7)
-    with pytest.raises(ValueError, match="python -m robot.deploy"):
+    with pytest.raises(ValueError, match="python -m deploy.arm"):
         yam_env.evaluate(lambda o: None, args)
     perfect = yam_env.evaluate(lambda o: np.repeat(np.asarray(o["state"])[:, -1:, :], 16, 1), held)
     assert perfect["chunks"] == 1 and perfect["gripper_error"] == 0.0  # one chunk start in a 3-step episode
@@ -684,7 +684,7 @@ def test_record_train_deploy_with_the_proprioception(recording, tmp_path):
     import train  # in this process: train.py's own tests run it as a subprocess already
     ckpt = str(train.main([*TRAIN_YAM, "--data", str(recording), "--obs", "state", "--max-steps", "40",
                            "--out", str(tmp_path / "run")]))
-    out = run("-m", "robot.deploy", "--ckpt", ckpt, "--steps", "12", "--threads", "1", "--sim-log",
+    out = run("-m", "deploy.arm", "--ckpt", ckpt, "--steps", "12", "--threads", "1", "--sim-log",
               str(tmp_path / "frames.json"), *SIM).stdout
     assert "12 steps in" in out and "12 targets sent" in out
     frames = json.loads((tmp_path / "frames.json").read_text())
@@ -695,12 +695,12 @@ def test_record_train_deploy_with_the_proprioception(recording, tmp_path):
 def test_record_train_evaluate_deploy_with_both_cameras(recording, tmp_path, monkeypatch):
     import eval as evaluate_script
     import train
-    from robot import deploy
+    from deploy import arm
     ckpt = str(train.main([*TRAIN_YAM, "--data", str(recording), "--holdout", "1", "--max-steps", "2",
                            "--out", str(tmp_path / "run")]))
     scores = evaluate_script.main(["--ckpt", ckpt, "--nfe", "1", "--threads", "1"])
     assert scores[0]["chunks"] == 4 and np.isfinite(scores[0]["joint_error"])  # 25 held-out steps: 0, 8, 16, 24
-    seen, real = [], deploy.policy_from_checkpoint
+    seen, real = [], arm.policy_from_checkpoint
 
     def clipped(state):  # the two-step policy, its targets clipped into the limits (an untrained one's are refused)
         policy = real(state)
@@ -711,9 +711,9 @@ def test_record_train_evaluate_deploy_with_both_cameras(recording, tmp_path, mon
             lo, hi = np.append(JOINT_LIMITS[:, 0], 0.0), np.append(JOINT_LIMITS[:, 1], 1.0)
             return np.clip(chunk, lo, hi)
         return call
-    monkeypatch.setattr(deploy, "policy_from_checkpoint", clipped)
+    monkeypatch.setattr(arm, "policy_from_checkpoint", clipped)
     log = tmp_path / "frames.json"
-    assert deploy.main(["--ckpt", ckpt, "--steps", "10", "--threads", "1", "--sim-log", str(log), *SIM]) == \
+    assert arm.main(["--ckpt", ckpt, "--steps", "10", "--threads", "1", "--sim-log", str(log), *SIM]) == \
         {"steps": 10, "sent": 10}
     assert len(seen) == 2 and seen[0] == {"state": ((1, 2, 7), np.float64), "front": ((1, 2, 16, 16, 3), np.uint8),
                                           "wrist": ((1, 2, 16, 16, 3), np.uint8)}
@@ -745,7 +745,7 @@ SIM_LIMITS = np.concatenate([JOINT_LIMITS, [[0.0, 2.0]]])  # the gripper's motor
 
 
 class Interrupt:
-    """Stands in for robot.deploy's time module: Ctrl-C on the n-th sleep."""
+    """Stands in for deploy.arm's time module: Ctrl-C on the n-th sleep."""
 
     def __init__(self, n):
         self.n, self.monotonic = n, time.monotonic
@@ -758,11 +758,11 @@ class Interrupt:
 
 
 def test_deploy_dry_run_sends_nothing_and_ctrl_c_damps_then_disables(checkpoint, tmp_path, monkeypatch, capsys):
-    from robot import deploy
-    monkeypatch.setattr(deploy, "time", Interrupt(4))
-    monkeypatch.setattr(deploy, "policy_from_checkpoint", reaching)
+    from deploy import arm
+    monkeypatch.setattr(arm, "time", Interrupt(4))
+    monkeypatch.setattr(arm, "policy_from_checkpoint", reaching)
     log = tmp_path / "frames.json"
-    result = deploy.main(["--ckpt", checkpoint, "--dry-run", "--threads", "1", "--sim-log", str(log), *SIM])
+    result = arm.main(["--ckpt", checkpoint, "--dry-run", "--threads", "1", "--sim-log", str(log), *SIM])
     out, err = capsys.readouterr()
     assert result == {"steps": 4, "sent": 0} and out.count("would send joints [0.4, 0.8, 0.8, 0.1") == 4
     assert "stopped by Ctrl-C after 4 steps; damping, then disabling" in err
@@ -775,14 +775,14 @@ def test_deploy_dry_run_sends_nothing_and_ctrl_c_damps_then_disables(checkpoint,
 
 
 def test_deploy_refuses_a_nan_policy_output_and_halts(checkpoint, tmp_path, monkeypatch):
-    from robot import deploy
+    from deploy import arm
 
     def broken(state):
         return lambda obs, nfe, generator: np.where(np.arange(7) == 2, np.nan, reaching(state)(obs, nfe, generator))
-    monkeypatch.setattr(deploy, "policy_from_checkpoint", broken)
+    monkeypatch.setattr(arm, "policy_from_checkpoint", broken)
     log = tmp_path / "frames.json"
     with pytest.raises(ValueError, match=r"target at step 0 was refused: refused a non-finite command"):
-        deploy.main(["--ckpt", checkpoint, "--threads", "1", "--sim-log", str(log), *SIM])
+        arm.main(["--ckpt", checkpoint, "--threads", "1", "--sim-log", str(log), *SIM])
     frames = json.loads(log.read_text())
     assert all(np.isfinite([f.get("p", 0), f.get("v", 0), f.get("tau", 0)]).all() for f in frames)
     assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))

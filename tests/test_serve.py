@@ -1,4 +1,4 @@
-"""serve.py and robot/client.py on a real loopback socket: replies equal Policy's chunks for the same seeds, batched
+"""deploy/serve.py and deploy/client.py on a real loopback socket: replies equal Policy's chunks for the same seeds, batched
 or not; malformed and wrongly shaped requests get error replies naming the field and the server goes on; a client
 that vanishes costs nothing; AsyncChunks asks ahead and switches chunks at the right entries. Every wait is bounded."""
 import selectors
@@ -13,10 +13,10 @@ import torch
 
 zmq = pytest.importorskip("zmq")
 
-import serve  # noqa: E402
+from deploy import serve  # noqa: E402
 from conftest import ROOT, TINY, run  # noqa: E402
 from policy import Policy  # noqa: E402
-from robot.client import AsyncChunks, PolicyClient, ServerError, pack  # noqa: E402
+from deploy.client import AsyncChunks, PolicyClient, ServerError, pack  # noqa: E402
 
 TIMEOUT = 10.0  # seconds any one reply may take
 
@@ -173,12 +173,12 @@ def test_async_chunks_on_a_real_server_switch_chunks_every_ta_steps(server):
 
 
 def test_serve_command_answers_then_stops_on_sigterm(lasa_run):
-    process = subprocess.Popen([sys.executable, "serve.py", "--ckpt", str(lasa_run), "--port", "0", "--threads", "1"],
+    process = subprocess.Popen([sys.executable, "-m", "deploy.serve", "--ckpt", str(lasa_run), "--port", "0", "--threads", "1"],
                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         selector = selectors.DefaultSelector()
         selector.register(process.stdout, selectors.EVENT_READ)
-        assert selector.select(timeout=60), "serve.py printed nothing"
+        assert selector.select(timeout=60), "deploy/serve.py printed nothing"
         line = process.stdout.readline()
         assert "127.0.0.1" in line, line
         client = PolicyClient(line.split(" at ")[-1].strip(), TIMEOUT)
@@ -223,13 +223,13 @@ def reaching_policy():
 
 
 def test_deploy_runs_the_arm_from_a_policy_server_asking_ahead():
-    from robot import deploy
+    from deploy import arm
     policy, info = reaching_policy()
     instance = serve.Server(serve.TorchBackend(policy, 1), {**info, "backend": "pytorch"}, port=0)
     thread = threading.Thread(target=instance.serve, daemon=True)
     thread.start()
     try:
-        result = deploy.main(["--server", instance.address, "--steps", "20", "--lead", "2", "--threads", "1", *SIM])
+        result = arm.main(["--server", instance.address, "--steps", "20", "--lead", "2", "--threads", "1", *SIM])
     finally:
         instance.stop()
         thread.join(TIMEOUT)
@@ -239,13 +239,13 @@ def test_deploy_runs_the_arm_from_a_policy_server_asking_ahead():
 
 def test_deploy_runs_an_exported_policy_with_blending(tmp_path, capsys):
     pytest.importorskip("onnxruntime")
-    import export
-    from robot import deploy
+    from deploy import export
+    from deploy import arm
     policy, info = reaching_policy()
     path = export.export_policy(policy, tmp_path / "yam.onnx", 1, info)
-    result = deploy.main(["--onnx", str(path), "--steps", "10", "--threads", "1", "--blend", "--candidates", "2",
+    result = arm.main(["--onnx", str(path), "--steps", "10", "--threads", "1", "--blend", "--candidates", "2",
                           "--dry-run", *SIM])
     assert result == {"steps": 10, "sent": 0}
     assert capsys.readouterr().out.count("would send joints [0.4, 0.8, 0.8, 0.1") == 10
     with pytest.raises(ValueError, match="give one of --ckpt"):
-        deploy.main(["--onnx", str(path), "--server", "tcp://127.0.0.1:1", *SIM])
+        arm.main(["--onnx", str(path), "--server", "tcp://127.0.0.1:1", *SIM])

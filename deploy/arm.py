@@ -1,11 +1,11 @@
-"""Run a trained policy on the YAM arm in closed loop: python -m robot.deploy --ckpt PATH --can can0
+"""Run a trained policy on the YAM arm in closed loop: python -m deploy.arm --ckpt PATH --can can0
 [--nfe 1] [--hz 10] [--steps N] [--dry-run] [--sim], or --onnx policy.onnx, or --server tcp://HOST:PORT.
 
-The policy is a checkpoint's (PyTorch), an exported graph (export.py, under onnxruntime) or a policy server's
-(serve.py): with --server the next chunk is asked for --lead steps before the current one runs out, while the
-arm goes on with the current one (robot/client.py's AsyncChunks), so the arm does not wait on the network.
+The policy is a checkpoint's (PyTorch), an exported graph (deploy/export.py, under onnxruntime) or a policy server's
+(deploy/serve.py): with --server the next chunk is asked for --lead steps before the current one runs out, while the
+arm goes on with the current one (deploy/client.py's AsyncChunks), so the arm does not wait on the network.
 --blend blends each chunk into the previous one's continuation on the action manifold and --candidates K
-executes the nearest of K prior draws (blending.py; with --ckpt or --onnx).
+executes the nearest of K prior draws (deploy/blending.py; with --ckpt or --onnx).
 
 Every 1 / hz seconds: observe (the proprioception and the newest frame of each camera, resized to the
 training size), and every Ta steps ask the policy for a chunk of Tp targets from the last To observations;
@@ -28,7 +28,7 @@ import torch
 import cli
 from manifolds import manifold_from_repr
 from policy import load_checkpoint, policy_from_checkpoint
-from robot.client import AsyncChunks, PolicyClient, ServerError
+from deploy.client import AsyncChunks, PolicyClient, ServerError
 from robot.gravity import MujocoGravity
 from robot.yam import ArmConfig, ArmHalted, UnsafeCommand, YAM
 
@@ -38,15 +38,15 @@ class Args:
     ckpt: str = ""
     """checkpoint of a policy trained with train.py --task yam"""
     onnx: str = ""
-    """instead of --ckpt: a policy exported by export.py, run under onnxruntime"""
+    """instead of --ckpt: a policy exported by deploy/export.py, run under onnxruntime"""
     server: str = ""
-    """instead of --ckpt: a policy server's address (python serve.py), e.g. tcp://127.0.0.1:5555"""
+    """instead of --ckpt: a policy server's address (python -m deploy.serve), e.g. tcp://127.0.0.1:5555"""
     lead: int = 2
     """with --server: ask for the next chunk this many steps before the current one runs out"""
     server_timeout: float = 2.0
     """with --server: seconds to wait for a chunk before stopping the arm"""
     blend: bool = False
-    """blend each chunk into the previous chunk's continuation on the action manifold (blending.py)"""
+    """blend each chunk into the previous chunk's continuation on the action manifold (deploy/blending.py)"""
     candidates: int = 1
     """draw this many prior samples per chunk and execute the one nearest the previous continuation"""
     can: str = "can0"
@@ -96,7 +96,7 @@ def policy_source(args):
     if sum(map(bool, (args.ckpt, args.onnx, args.server))) != 1:
         raise ValueError("give one of --ckpt (a checkpoint), --onnx (an exported policy) or --server (a policy server)")
     if args.onnx:
-        from export import OnnxPolicy
+        from deploy.export import OnnxPolicy
         policy = OnnxPolicy(args.onnx, args.threads)
         return policy, policy.meta
     if args.server:
@@ -151,7 +151,7 @@ def main(argv=None):
     with_cameras = bool(sizes)
     generator = torch.Generator().manual_seed(args.seed)
     if args.blend or args.candidates > 1:
-        from blending import ChunkExecutor
+        from deploy.blending import ChunkExecutor
         executor = ChunkExecutor(policy, manifold_from_repr(description["manifold"]), action_horizon, args.blend,
                                  args.candidates, args.nfe, generator)
         policy = lambda obs, nfe, generator: executor(obs)  # noqa: E731 (the executor holds nfe and generator)

@@ -1,9 +1,9 @@
-"""A policy server: python serve.py --ckpt runs/<run>/ckpt --port 5555 [--host 127.0.0.1], or --onnx policy.onnx.
+"""A policy server: python -m deploy.serve --ckpt runs/<run>/ckpt --port 5555 [--host 127.0.0.1], or --onnx policy.onnx.
 
-Answers observation -> chunk over ZeroMQ (a ROUTER socket at tcp://HOST:PORT; the framing is robot/client.py's:
+Answers observation -> chunk over ZeroMQ (a ROUTER socket at tcp://HOST:PORT; the framing is deploy/client.py's:
 a JSON header frame, then the arrays' raw bytes). HOST is 127.0.0.1 by default, so that only this machine is
 served; give --host 0.0.0.0 to serve a network you trust (there is no authentication). The policy runs in
-PyTorch (Policy, at the request's NFE or --nfe) or, with --onnx, as the graph export.py wrote (its NFE).
+PyTorch (Policy, at the request's NFE or --nfe) or, with --onnx, as the graph deploy/export.py wrote (its NFE).
 
 Requests that wait together are answered by one batched call (at most --max-batch observations), each with
 its own a_0: drawn with torch.Generator().manual_seed(seed) when the request gives a seed, else from the
@@ -25,7 +25,7 @@ import torch
 import cli
 from checkpoint import find_checkpoint, load_checkpoint
 from policy import as_observation, policy_from_checkpoint
-from robot.client import pack, unpack
+from deploy.wire import pack, unpack
 
 
 @dataclasses.dataclass
@@ -37,7 +37,7 @@ class Args:
     host: str = "127.0.0.1"
     """interface to listen on: 127.0.0.1 serves this machine only"""
     onnx: str = ""
-    """serve this exported graph (export.py) under onnxruntime instead of a checkpoint's PyTorch policy"""
+    """serve this exported graph (deploy/export.py) under onnxruntime instead of a checkpoint's PyTorch policy"""
     nfe: int = 1
     """network evaluations per chunk where a request names none (PyTorch only; a graph has its own)"""
     max_batch: int = 16
@@ -201,7 +201,7 @@ class Server:
 def backend_of(args):
     """(backend, info): the checkpoint's policy, or the exported graph (whose metadata describes it)."""
     if args.onnx:
-        from export import OnnxPolicy
+        from deploy.export import OnnxPolicy
 
         exported = OnnxPolicy(args.onnx, args.threads)
         meta = exported.meta

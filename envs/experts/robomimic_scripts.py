@@ -1,5 +1,5 @@
 """The scripted Robomimic experts: one arm through its OSC controller (`Arm`), and the scripts of Transport and Tool
-Hang (python -m envs.robomimic_expert records their demonstrations; Lift's and Can's are in robomimic_pick.py).
+Hang (python -m envs.experts.robomimic records their demonstrations; Lift's and Can's are in robomimic_pick.py).
 
 The robomimic human datasets cannot be downloaded here, so the experts read the privileged simulator state (object
 poses) and drive each arm through waypoints with the environment's own operational-space controller: at every step
@@ -25,7 +25,7 @@ hammer so the handle points along +y and holds it over the gap between the table
 robot1's grasp point lies where it would on a level handle; robot1 grasps the other end of the handle (nearer the
 middle when the heavy head is on robot0's side, so that it does not carry the hammer by a long lever), robot0 lets
 go and backs off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it.
-Measured (`python -m envs.robomimic_expert --task transport --episodes 20 --seed S`): 20 of 20 on seeds 0 to 19,
+Measured (`python -m envs.experts.robomimic --task transport --episodes 20 --seed S`): 20 of 20 on seeds 0 to 19,
 which it was tuned on (also since the pose is read without sim.forward); before that change, 19 of 20 on the unseen
 evaluation seeds 100000 to 100019 and 20 of 20 on 100020 to 100039 (see RESULTS.md).
 

@@ -1,15 +1,15 @@
 """The scripted experts of Robomimic's pick tasks, Lift and Can, on robomimic_scripts.Arm (its docstring says how an
-arm follows waypoints through the OSC controller); python -m envs.robomimic_expert records their demonstrations.
+arm follows waypoints through the OSC controller); python -m envs.experts.robomimic records their demonstrations.
 
 Lift (one arm, 7-D): over the cube, down, close across it, lift 20 cm (the approach height and the lifting speed
 drawn per episode). Can: over the can, down, close, up to a carrying height, over the can's compartment of the other
-bin (off its centre by up to 2 cm), down to 20 cm over its floor, let go. Measured (`python -m envs.robomimic_expert
+bin (off its centre by up to 2 cm), down to 20 cm over its floor, let go. Measured (`python -m envs.experts.robomimic
 --task lift|can --episodes 50 --seed 100000 --keep-failures`): 50 of 50 each on the unseen evaluation seeds, and
 100 of 100 each on the default recording's seeds 0 to 99 (Lift in 78 s, about 55 steps an episode; Can about 150).
 
 Exports: lift_script, can_script.
 """
-from envs.robomimic_scripts import CLOSED, OPEN, Arm
+from envs.experts.robomimic_scripts import CLOSED, OPEN, Arm
 
 
 def lift_script(env, rng):

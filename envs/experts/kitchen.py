@@ -1,6 +1,6 @@
 """A scripted end-effector expert for Franka Kitchen and the offline generator of its demonstrations.
 
-    python -m envs.kitchen_expert [--episodes 40] [--seed 0] [--out data/kitchen_expert.hdf5]
+    python -m envs.experts.kitchen [--episodes 40] [--seed 0] [--out data/kitchen_expert.hdf5]
 
 How the expert works. It plans in end-effector space, from the positions of the model's object sites and
 joint anchors read at the start of each subtask, and commands poses through KitchenPoseEnv (differential
@@ -193,7 +193,7 @@ def generate(path, episodes=40, seed=0, progress=True):
     def write(f):
         buffer = io.BytesIO()
         with h5py.File(buffer, "w") as h5:
-            h5.attrs["source"] = "envs/kitchen_expert.py"
+            h5.attrs["source"] = "envs/experts/kitchen.py"
             h5.attrs["actions"] = "pose"  # kitchen.to_action of the commanded pose, not joint velocities
             for e, (obs, actions, rewards, completed, order) in enumerate(records):
                 group = h5.create_group(f"episode_{e}")

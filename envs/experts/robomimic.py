@@ -1,8 +1,8 @@
 """Scripted experts for Robomimic Transport and Tool Hang, and the offline generator of their demonstrations.
 
-    python -m envs.robomimic_expert --task transport|toolhang [--episodes 20] [--seed 0] [--out FILE] [--cameras]
+    python -m envs.experts.robomimic --task transport|toolhang [--episodes 20] [--seed 0] [--out FILE] [--cameras]
 
-The robomimic human datasets cannot be downloaded here, so the experts of envs/robomimic_scripts.py (its
+The robomimic human datasets cannot be downloaded here, so the experts of envs/experts/robomimic_scripts.py (its
 docstring says how they work and what they measure) read the privileged simulator state and drive the arms through
 waypoints with the environment's own operational-space controller; this file runs them and records.
 
@@ -22,8 +22,8 @@ import time
 import numpy as np
 
 from envs.robomimic import ROBOSUITE, RobomimicEnv, camera_keys, env_args, state_keys, write_hdf5
-from envs.robomimic_pick import can_script, lift_script
-from envs.robomimic_scripts import toolhang_script, transport_script
+from envs.experts.robomimic_pick import can_script, lift_script
+from envs.experts.robomimic_scripts import toolhang_script, transport_script
 
 SCRIPTS = {"lift": lift_script, "can": can_script, "transport": transport_script, "toolhang": toolhang_script}
 EPISODES = {"lift": 100, "can": 100, "transport": 20, "toolhang": 20}  # the default recording's episodes

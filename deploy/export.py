@@ -1,4 +1,4 @@
-"""Export a trained policy as one ONNX graph: python export.py --ckpt runs/<run>/ckpt --out policy.onnx [--nfe 1].
+"""Export a trained policy as one ONNX graph: python -m deploy.export --ckpt runs/<run>/ckpt --out policy.onnx [--nfe 1].
 
 The graph is the whole policy call of policy.Policy: the observation normalisation, the encoder, the method's
 sampler (its network evaluations, the head and the manifold maps) and the chunk on A^Tp out. Chunks are learnt
@@ -183,7 +183,7 @@ class OnnxPolicy:
         self.session = onnx_session(path, threads)
         props = self.session.get_modelmeta().custom_metadata_map
         if "rmfp" not in props:
-            raise ValueError(f"{path} is not a policy written by export.py (no 'rmfp' metadata)")
+            raise ValueError(f"{path} is not a policy written by deploy/export.py (no 'rmfp' metadata)")
         self.meta = meta = json.loads(props["rmfp"])
         action = manifold_from_repr(meta["manifold"])
         self.horizon, self.nfe = meta["horizons"]["prediction"], meta["nfe"]

@@ -2,7 +2,7 @@
 
 A task calls its policy every Ta steps for a chunk of Tp actions and executes the first Ta. The previous
 chunk's unexecuted continuation prev[Ta:] and the first L = Tp - Ta actions of the new chunk then name
-actions for the same steps. ChunkExecutor wraps any policy (Policy, export.OnnxPolicy, robot.client's
+actions for the same steps. ChunkExecutor wraps any policy (Policy, export.OnnxPolicy, deploy.client's
 PolicyClient) with the same call, policy(obs) -> chunk, and keeps the previous chunk:
 
     blend        the overlap is blended on M: the j-th shared step becomes the point at w_j of the geodesic

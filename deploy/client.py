@@ -1,26 +1,17 @@
-"""The policy server's client and its framing; asynchronous chunks for a control loop; a loopback benchmark:
-python -m robot.client --address tcp://127.0.0.1:5555 --clients 1 4 --requests 200.
+"""The policy server's client, asynchronous chunks for a control loop, and a loopback benchmark:
+python -m deploy.client --address tcp://127.0.0.1:5555 --clients 1 4 --requests 200.
 
-Framing (ZeroMQ multipart messages; serve.py answers on a ROUTER socket, a client talks through a DEALER):
-    request  frame 0: JSON {"id": int, "obs": {name: {"shape": [...], "dtype": "float32"}, ...}, "seed": int?}
-             frames 1..: the raw bytes (C order, little-endian) of each array, in the order of "obs"
-             {"id": int, "info": true} asks for the policy's description (horizons, cameras, manifold, ...)
-    reply    frame 0: JSON {"id": int, "chunk": {"shape": [B, Tp, D], "dtype": "float64"}}, frame 1: its bytes;
-             or {"id": int, "error": "what was wrong"}, or {"id": int, "info": {...}}
-"obs" holds "state" (B, To, obs_dim) and, for a camera policy, one (B, To, H, W, 3) uint8 entry per camera.
-"seed" makes the server draw a_0 with torch.Generator().manual_seed(seed), so that a reply equals
-Policy(obs, nfe, that generator); without it the server's own generator draws.
+It speaks the server's wire format (deploy/wire.py: a JSON header frame, then the arrays' raw bytes).
 
 AsyncChunks runs a control loop one action per step: it asks for the next chunk `lead` steps before the
 current one runs out, with the observation of that step, and while it waits the current chunk goes on, so
 the arm does not wait on the network or the policy; the new chunk starts at its entry `lead`, the step it
 was asked for plus the steps that passed.
 
-Exports: pack, unpack, ServerError, draw_seed, PolicyClient, AsyncChunks, Args, main.
+Exports: ServerError, draw_seed, PolicyClient, AsyncChunks, Args, main.
 """
 import dataclasses
 import itertools
-import json
 import statistics
 import threading
 import time
@@ -28,40 +19,7 @@ import time
 import numpy as np
 
 import cli
-
-DTYPES = ("float32", "float64", "uint8")
-
-
-def pack(header, arrays=()):
-    """A multipart message: the JSON header (with each array's shape and dtype under header["obs"] or "chunk")
-    and the arrays' bytes."""
-    return [json.dumps(header).encode()] + [np.ascontiguousarray(a).tobytes() for a in arrays]
-
-
-def unpack(frames):
-    """(header, {name: array}) of a message; ValueError naming what is malformed."""
-    try:
-        header = json.loads(frames[0])
-    except (ValueError, UnicodeDecodeError, IndexError):
-        raise ValueError("the first frame is not a JSON header") from None
-    if not isinstance(header, dict):
-        raise ValueError("the header must be a JSON object")
-    specs = header.get("obs", {"chunk": header["chunk"]} if "chunk" in header else {})
-    if not isinstance(specs, dict):
-        raise ValueError("'obs' must map names to {shape, dtype}")
-    if len(frames) - 1 != len(specs):
-        raise ValueError(f"the header names {len(specs)} arrays, the message carries {len(frames) - 1}")
-    arrays = {}
-    for (name, spec), data in zip(specs.items(), frames[1:]):
-        if not isinstance(spec, dict) or spec.get("dtype") not in DTYPES or not isinstance(spec.get("shape"), list) \
-                or not all(isinstance(n, int) and n >= 0 for n in spec["shape"]):
-            raise ValueError(f"obs[{name!r}] needs a shape (list of sizes) and a dtype of {', '.join(DTYPES)}")
-        dtype = np.dtype(spec["dtype"]).newbyteorder("<")
-        expected = int(np.prod(spec["shape"])) * dtype.itemsize
-        if len(data) != expected:
-            raise ValueError(f"obs[{name!r}]: shape {spec['shape']} of {spec['dtype']} is {expected} bytes, got {len(data)}")
-        arrays[name] = np.frombuffer(data, dtype).reshape(spec["shape"])
-    return header, arrays
+from deploy.wire import pack, unpack
 
 
 class ServerError(RuntimeError):
@@ -175,7 +133,7 @@ class AsyncChunks:
 @dataclasses.dataclass
 class Args:
     address: str = "tcp://127.0.0.1:5555"
-    """the policy server (python serve.py --ckpt ... --port N)"""
+    """the policy server (python -m deploy.serve --ckpt ... --port N)"""
     clients: tuple[int, ...] = (1, 4)
     """numbers of concurrent clients to measure"""
     requests: int = 200

@@ -1,0 +1,52 @@
+"""The policy server's wire format, beside the server (deploy/serve.py) that answers in it; deploy/client.py
+speaks it too.
+
+ZeroMQ multipart messages (the server's ROUTER socket, a client's DEALER):
+    request  frame 0: JSON {"id": int, "obs": {name: {"shape": [...], "dtype": "float32"}, ...}, "seed": int?}
+             frames 1..: the raw bytes (C order, little-endian) of each array, in the order of "obs"
+             {"id": int, "info": true} asks for the policy's description (horizons, cameras, manifold, ...)
+    reply    frame 0: JSON {"id": int, "chunk": {"shape": [B, Tp, D], "dtype": "float64"}}, frame 1: its bytes;
+             or {"id": int, "error": "what was wrong"}, or {"id": int, "info": {...}}
+"obs" holds "state" (B, To, obs_dim) and, for a camera policy, one (B, To, H, W, 3) uint8 entry per camera.
+"seed" makes the server draw a_0 with torch.Generator().manual_seed(seed), so that a reply equals
+Policy(obs, nfe, that generator); without it the server's own generator draws.
+
+Exports: DTYPES, pack, unpack.
+"""
+import json
+
+import numpy as np
+
+DTYPES = ("float32", "float64", "uint8")
+
+
+def pack(header, arrays=()):
+    """A multipart message: the JSON header (with each array's shape and dtype under header["obs"] or "chunk")
+    and the arrays' bytes."""
+    return [json.dumps(header).encode()] + [np.ascontiguousarray(a).tobytes() for a in arrays]
+
+
+def unpack(frames):
+    """(header, {name: array}) of a message; ValueError naming what is malformed."""
+    try:
+        header = json.loads(frames[0])
+    except (ValueError, UnicodeDecodeError, IndexError):
+        raise ValueError("the first frame is not a JSON header") from None
+    if not isinstance(header, dict):
+        raise ValueError("the header must be a JSON object")
+    specs = header.get("obs", {"chunk": header["chunk"]} if "chunk" in header else {})
+    if not isinstance(specs, dict):
+        raise ValueError("'obs' must map names to {shape, dtype}")
+    if len(frames) - 1 != len(specs):
+        raise ValueError(f"the header names {len(specs)} arrays, the message carries {len(frames) - 1}")
+    arrays = {}
+    for (name, spec), data in zip(specs.items(), frames[1:]):
+        if not isinstance(spec, dict) or spec.get("dtype") not in DTYPES or not isinstance(spec.get("shape"), list) \
+                or not all(isinstance(n, int) and n >= 0 for n in spec["shape"]):
+            raise ValueError(f"obs[{name!r}] needs a shape (list of sizes) and a dtype of {', '.join(DTYPES)}")
+        dtype = np.dtype(spec["dtype"]).newbyteorder("<")
+        expected = int(np.prod(spec["shape"])) * dtype.itemsize
+        if len(data) != expected:
+            raise ValueError(f"obs[{name!r}]: shape {spec['shape']} of {spec['dtype']} is {expected} bytes, got {len(data)}")
+        arrays[name] = np.frombuffer(data, dtype).reshape(spec["shape"])
+    return header, arrays
