@@ -23,7 +23,7 @@ from atomic import write_atomically
 from checkpoint import find_checkpoint, load_checkpoint
 from policy import PAPER_NAMES, policy_from_checkpoint
 from rdp import SPACINGS
-from train import set_threads
+from run_control import set_threads
 
 
 @dataclasses.dataclass

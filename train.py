@@ -12,22 +12,19 @@ with --device cuda), each with --batch-size chunks of every effective batch of N
 process draws the whole batch's randomness from the same seed and keeps its share, so the run equals a
 single process at the effective batch; the progress bar and the checkpoints are rank 0's.
 """
+import argparse
 import copy
 import dataclasses
 import math
-import os
 import pathlib
-import shlex
-import signal
 import sys
-import time
 
 import torch
-from tqdm import tqdm
 
 import cli
 import envs
 import presets
+import run_control
 from manifolds import Power
 from priors import SPHERE_PRIORS, make_prior, sphere_means
 from checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
@@ -50,8 +47,7 @@ class NetArgs:
 @dataclasses.dataclass
 class Args:
     task: str = "lasa"
-    """benchmark to train on: lasa (spherical LASA), pusht (spherical Push-T), kitchen (Franka Kitchen), yam
-    (the real arm's recordings), toolhang, transport, lift or can (Robomimic), lerobot (a LeRobot dataset folder)"""
+    """benchmark to train on, one of the tasks listed above (envs.TASK_NAMES)"""
     preset: str | None = None
     """paper: the paper's budget for the task (presets.py: UNet widths, batch, epochs, learning rate, weight decay,
     EMA, observation, the human demonstrations' path); an option given on the command line wins over it, and
@@ -63,13 +59,11 @@ class Args:
     L-multimodal; elsewhere a file or folder in a format the task's module names (its default is recorded by the
     task's scripted expert on first use)"""
     obs: str | None = None
-    """observation kind (default: the task's first): state everywhere; image on pusht, toolhang and transport;
-    cameras (the default) or state on yam"""
+    """observation kind (default: the task's first; --task T --help lists task T's)"""
     holdout: int = 0
     """yam and lerobot: the last K recorded episodes left out of training, for eval.py's open-loop score"""
     epochs: int | None = None
-    """passes over the training windows (default: the task's; 100 on lasa, 10 on pusht, 20 on kitchen, 50 on
-    yam and robomimic)"""
+    """passes over the training windows (default: the task's; --task T --help shows it)"""
     batch_size: int = 64
     """chunks per gradient step"""
     lr: float = 3e-3
@@ -77,25 +71,24 @@ class Args:
     weight_decay: float = 1e-6
     """AdamW weight decay"""
     warmup_steps: int = 500
-    """steps of linear learning-rate warm-up before the cosine decay"""
+    """steps of linear learning-rate warm-up before the cosine decay; a run shorter than four warm-ups warms up
+    over a quarter of its steps instead, so that it reaches the peak rate and decays"""
     ema_decay: float = 0.999
     """decay of the exponential moving average of the weights (warmed up as (1 + k) / (10 + k))"""
     lambda_anchor: float = 1.0
     """weight of L_anchor, Eq. (12)"""
     lambda_semi: float | None = None
-    """weight of L_semi, Eq. (12) (default: the task's, the paper's: 5 on spherical LASA, 1 elsewhere)"""
+    """weight of L_semi, Eq. (12) (default: the task's, the paper's; --task T --help shows it)"""
     prior: str | None = None
     """prior on spherical factors: wrapped (a wrapped Gaussian at the Frechet mean of the demonstrated actions),
-    hemi (uniform on the hemisphere of that mean) or uni (default: the task's, wrapped as the paper's Sec. III-C;
-    hemi on lasa and kitchen, as its Sec. IV)"""
+    hemi (uniform on the hemisphere of that mean) or uni (default: the task's; --task T --help shows it)"""
     prior_scale: float = 1.0
     """standard deviation of the wrapped Gaussian prior (prior = wrapped only)"""
     weight_velocity: bool | None = None
     """rmfp-v: apply the pole weight w to the velocity head's losses too (default: the task's; the paper weights
-    the endpoint head only, Sec. III-B-2, which every task follows but pusht)"""
+    the endpoint head only, Sec. III-B-2)"""
     ddim_spacing: str = "leading"
-    """rdp-eps, rdp-x, dp: the DDIM grid, leading (Diffusion Policy's diffusers default: [0] at 1 NFE, [50, 0] at
-    2) or trailing ([99], [99, 49]); eval.py can change it"""
+    """rdp-eps, rdp-x, dp: the DDIM grid, leading or trailing (docs/methods.md); eval.py can change it"""
     seed: int = 0
     """seed of every random draw of the run"""
     out: str | None = None
@@ -106,16 +99,12 @@ class Args:
     """steps between checkpoints"""
     threads: int | None = None
     """torch CPU threads (default: 1 while other work keeps the machine's cores busy, else torch's; see
-    set_threads)"""
+    run_control.set_threads)"""
     max_steps: int | None = None
     """stop after this many steps of the schedule (default: run every epoch); for tests and timing"""
     device: str = "cpu"
     """cpu, or cuda (under torchrun each process takes the GPU of its local rank)"""
     net: NetArgs = dataclasses.field(default_factory=NetArgs)
-
-
-RESUMABLE = ("resume", "max_steps", "threads", "checkpoint_every", "device")  # options that may change on --resume
-FIRST_CHECKPOINT = 50  # steps: a short or interrupted first run still leaves a checkpoint
 
 
 def resolve(args):
@@ -144,7 +133,7 @@ def resolve(args):
 
 def resumed(args, given, folder):
     """--resume: every option not given again takes the checkpoint's value; a given one that differs from it is
-    refused by name (except those of RESUMABLE)."""
+    refused by name (except those of run_control.RESUMABLE)."""
     try:
         path = find_checkpoint(folder)
     except FileNotFoundError:
@@ -152,34 +141,10 @@ def resumed(args, given, folder):
     flat = lambda d: {**{k: v for k, v in d.items() if k != "net"}, **d["net"]}  # noqa: E731
     # an option newer than the checkpoint counts as the task's default
     stored = {**flat(dataclasses.asdict(resolve(Args(task=args.task))[0])), **flat(load_checkpoint(path)["config"])}
-    now = flat(dataclasses.asdict(args))
-    changed = [k for k in sorted(given) if k not in RESUMABLE and now[k] != stored[k]]
-    if changed:
-        raise ValueError(f"{path} was written with other values of {', '.join(changed)}; resume with the same "
-                         "options, or leave them out to keep the run's")
-    values = {k: now[k] if k in given or k == "resume" else stored[k] for k in now}
+    values = run_control.resumed_values(flat(dataclasses.asdict(args)), stored, given, path)
     nets = {f.name for f in dataclasses.fields(NetArgs)}
     values = {**{k: v for k, v in values.items() if k not in nets}, "net": {k: values[k] for k in nets}}
     return resolve(cli.from_dict(Args, values))
-
-
-class StopRequest:
-    """SIGINT (Ctrl-C) or SIGTERM asks the training loop to stop after its current step, with a checkpoint;
-    a second one stops it at once."""
-
-    def __enter__(self):
-        self.name = None
-        self.previous = {s: signal.signal(s, self.handle) for s in (signal.SIGINT, signal.SIGTERM)}
-        return self
-
-    def handle(self, signum, frame):
-        if self.name is not None:
-            raise KeyboardInterrupt
-        self.name = signal.Signals(signum).name
-
-    def __exit__(self, *exc):
-        for s, handler in self.previous.items():
-            signal.signal(s, handler)
 
 
 def run_folder(args, task, options):
@@ -187,7 +152,10 @@ def run_folder(args, task, options):
 
 
 def warmup_cosine(warmup_steps, total_steps):
-    """Learning-rate factor: linear from 0 to 1 over the warm-up, then a cosine down to 0 at the end."""
+    """Learning-rate factor: linear from 0 to 1 over the warm-up, then a cosine down to 0 at the end. A run shorter
+    than four warm-ups warms up over a quarter of its steps, so that it reaches the peak rate and decays."""
+    warmup_steps = max(1, min(warmup_steps, total_steps // 4))
+
     def factor(step):
         if step < warmup_steps:
             return (step + 1) / warmup_steps
@@ -213,65 +181,83 @@ class Objective(torch.nn.Module):
         return self.method.loss(self.net, a0, a1, self.net.encode(obs), draws)
 
 
-TORCH_THREADS = torch.get_num_threads()  # torch's default, one per core
+def describe(argv):
+    """The help's text: this docstring and the tasks; with --task T, the defaults that task T gives the options."""
+    text = f"{__doc__}\ntasks (--task): {', '.join(envs.TASK_NAMES)}; python train.py --task T --help shows T's defaults\n"
+    if not {"-h", "--help"} & set(argv):
+        return text
+    known = argparse.ArgumentParser(add_help=False)
+    known.add_argument("--task")
+    name = known.parse_known_args(argv)[0].task
+    if name is None:
+        return text
+    try:
+        task = envs.load(name)
+    except (ValueError, ModuleNotFoundError) as error:
+        return f"{text}\n{error}\n"
+    return (f"{text}\n{name}'s defaults: --epochs {task.epochs}, --obs {' or '.join(task.obs_kinds)} (the first), "
+            f"--data {task.data or '(required)'}, --prior {task.prior}, --lambda-semi {task.lambda_semi:g}, "
+            f"--{'' if task.weight_velocity else 'no-'}weight-velocity, horizons To/Tp/Ta {task.To}/{task.Tp}/{task.Ta}\n")
 
 
-def set_threads(requested, processes=1):
-    """torch's CPU threads: `requested`, or by default torch's (one per core) when the machine is idle and one
-    when other work keeps its cores busy (load average above half a core), or under torchrun. Several threads
-    compete with that work and slow every step (measured on 2 cores: see the README)."""
-    if requested is None:
-        try:
-            busy = os.getloadavg()[0] > 0.5
-        except (AttributeError, OSError):  # no load average (Windows): assume other work
-            busy = True
-        requested = 1 if busy or processes > 1 else TORCH_THREADS
-    torch.set_num_threads(requested)
-    return requested
-
-
-def start_processes(device):
-    """(rank, world size, device): (0, 1, device) for `python train.py`; under torchrun (which sets RANK) the
-    process group (gloo on CPU, nccl on GPU) is started, for one process too (so that a 1-GPU torchrun runs
-    DDP over nccl), and each process takes its GPU."""
-    if "RANK" not in os.environ:
-        return 0, 1, torch.device(device)
-    world = int(os.environ["WORLD_SIZE"])
-    rank = int(os.environ["RANK"])
-    if device == "cuda":
-        device = f"cuda:{int(os.environ.get('LOCAL_RANK', rank))}"
-        torch.cuda.set_device(device)
-    torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
-    return rank, world, torch.device(device)
-
-
-def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    parsed, given = cli.parse(Args, argv, description=__doc__), cli.given(Args, argv)
+def configure(argv):
+    """(args, task, options, run folder) of a command line: the preset's values under the given options, the task's
+    defaults under both, or on --resume the checkpoint's. `--task T --help` adds task T's defaults to the help."""
+    parsed, given = cli.parse(Args, argv, description=describe(argv)), cli.given(Args, argv)
     args, task, options = resolve(presets.apply(parsed, given))  # given options beat the preset, it the task's
     folder = run_folder(args, task, options)
     if args.resume:  # the checkpoint's config holds the preset's values: only the options given again change
         args, task, options = resumed(args, given, folder)
     else:
         task.check_data(options)
-    rank, world, device = start_processes(args.device)
-    set_threads(args.threads, world)
+    return args, task, options, folder
+
+
+def restore(folder, world, rank, net, ema, optimizer, scheduler):
+    """--resume: load the checkpoint's weights, EMA, optimiser, schedule and random state; returns its step."""
+    state = load_checkpoint(folder, training=True)
+    if state.get("world_size", 1) != world:
+        raise ValueError(f"{folder / 'ckpt'} was written by {state.get('world_size', 1)} processes; resume with as many")
+    net.load_state_dict(state["model"])
+    ema.load_state_dict(state["ema"])
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    torch.set_rng_state(state["rng"])
+    return state["step"]
+
+
+def main(argv=None, on_step=None):
+    """Sec. III-C and Algorithm 1: the demonstrations, the action manifold, the prior, the method, the network,
+    AdamW and its schedule, the loop with the EMA of the weights, the checkpoint. `on_step(step)` is called after
+    each step (a test's hook: run_control.TrainingLoop)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args, task, options, folder = configure(argv)
+    rank, world, device = run_control.start_processes(args.device)
+    run_control.set_threads(args.threads, world)
     torch.manual_seed(args.seed)  # the same on every process: each one draws the whole batch's randomness
+
+    # the demonstrations: every window of To observations and the chunk of Tp actions that follows it
     obs, chunks = task.training_data(options)  # (N, To, o) or {"state": (N, To, o), camera: (N, To, H, W, 3)}, (N, Tp, D)
     obs, chunks = as_observation(obs), torch.as_tensor(chunks, dtype=torch.float32)
     state_obs = obs["state"] if isinstance(obs, dict) else obs
     n_windows, horizon, action_dim = chunks.shape
+    normalizer = Normalizer.fit(obs)
+    obs, chunks = select(normalizer(obs), device=device), chunks.to(device)
+
+    # the action manifold A and the chunk manifold M = A^Tp (Sec. III-A)
     A = task.manifold(options)
     M = Power(A, horizon)
 
-    normalizer = Normalizer.fit(obs)
-    obs, chunks = select(normalizer(obs), device=device), chunks.to(device)
-    # A window starts at every step of every demonstration, so the first actions of the windows are the demonstrated
-    # actions, each once (the whole windows repeat an episode's last action up to Tp times in their padding).
+    # the prior rho_0 (Sec. III-C). A window starts at every step of every demonstration, so the first actions of
+    # the windows are the demonstrated actions, each once (the windows repeat an episode's last action in padding).
     means = sphere_means(A, chunks[:, 0].cpu())
     prior = make_prior(A, sphere=args.prior, scale=args.prior_scale, means=means)
+
+    # the method: RMFP's L_anchor + lambda_semi L_semi (Eq. 12), or a baseline's loss
     method = make_method(args.method, M, args.lambda_anchor, args.lambda_semi, means, args.weight_velocity,
                          args.ddim_spacing)
+
+    # the network: the conditional 1-D UNet on the encoded observations (Sec. III-C), and its EMA
     net_spec = {"action_dim": action_dim, "obs_dim": state_obs.shape[-1], "obs_horizon": state_obs.shape[1],
                 "n_times": method.n_times, **dataclasses.asdict(args.net)}
     if isinstance(obs, dict):  # camera frames (N, To, H, W, 3) -> one ResNet-18 per camera
@@ -282,6 +268,7 @@ def main(argv=None):
     if torch.distributed.is_initialized():
         objective = torch.nn.parallel.DistributedDataParallel(objective)
 
+    # AdamW, a linear warm-up and a cosine decay over the run (Sec. III-C)
     batch_size = min(args.batch_size, n_windows // world)  # per process
     global_batch = batch_size * world
     steps_per_epoch = n_windows // global_batch
@@ -291,19 +278,14 @@ def main(argv=None):
 
     path, step = folder / "ckpt", 0
     if args.resume:
-        state = load_checkpoint(folder, training=True)
-        if state.get("world_size", 1) != world:
-            raise ValueError(f"{path} was written by {state.get('world_size', 1)} processes; resume with as many")
-        net.load_state_dict(state["model"])
-        ema.load_state_dict(state["ema"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["rng"])
-        step = state["step"]
+        step = restore(folder, world, rank, net, ema, optimizer, scheduler)
     elif (path.exists() or (folder / "ckpt.pt").exists()) and rank == 0:
         print(f"overwriting the run in {folder} (pass --resume to continue it)", file=sys.stderr)
+    if torch.distributed.is_initialized() and rank == 0:
+        print(f"{world} process{'es' * (world > 1)} x batch {batch_size} = effective batch {global_batch} (DDP over "
+              f"{torch.distributed.get_backend()})", file=sys.stderr)
 
-    def checkpoint():
+    def save(step):
         save_checkpoint(path, {
             "config": dataclasses.asdict(args), "step": step, "world_size": world, "model": net.state_dict(),
             "ema": ema.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
@@ -311,22 +293,19 @@ def main(argv=None):
             "prior": {"sphere": args.prior, "scale": args.prior_scale, "means": means},
             "horizons": {"observation": state_obs.shape[1], "prediction": horizon, "action": task.Ta}})
 
+    # the loop: one step of Algorithm 1 per batch, then the EMA of the weights
     last = total_steps if args.max_steps is None else min(total_steps, args.max_steps)
-    if torch.distributed.is_initialized() and rank == 0:
-        print(f"{world} process{'es' * (world > 1)} x batch {batch_size} = effective batch {global_batch} (DDP over "
-              f"{torch.distributed.get_backend()})", file=sys.stderr)
-    bar = tqdm(total=last, initial=step, desc=f"{args.method} {task.run_name(options)}", unit="step", dynamic_ncols=True,
-               disable=rank != 0)
-    start, stopped, first = time.time(), None, step
-    net.train()
+    loop = run_control.TrainingLoop(step, last, save, args.checkpoint_every, f"{args.method} {task.run_name(options)}",
+                                    rank, world, device, on_step)
     mine = slice(rank, None, world)  # this process's share of a global batch, as torch's DistributedSampler splits
-    with StopRequest() as request:
-        while step < last and stopped is None:
+    net.train()
+    with loop:
+        while step < last and loop.stopped is None:
             epoch, offset = divmod(step, steps_per_epoch)
             # the order of an epoch depends on (seed, epoch) only, so a resumed run sees the same batches
             order = torch.randperm(n_windows, generator=torch.Generator().manual_seed(args.seed * 1_000_003 + epoch))
             for index in order[offset * global_batch:steps_per_epoch * global_batch].split(global_batch):
-                a0 = method.initial_point(prior, (global_batch, horizon))[mine].to(device)
+                a0 = method.initial_point(prior, (global_batch, horizon))[mine].to(device)  # (B, Tp, D) on M
                 draws = {k: v[mine].to(device) for k, v in method.draw((global_batch, horizon, action_dim)).items()}
                 local = index[mine].to(device)
                 loss, parts = objective(select(obs, local), a0, chunks[local], draws)
@@ -336,39 +315,10 @@ def main(argv=None):
                 scheduler.step()
                 update_ema(ema, net, step, args.ema_decay)
                 step += 1
-                bar.set_postfix({k: f"{v.item():.4f}" for k, v in parts.items()}, refresh=False)
-                if step < last:
-                    bar.update()
-                else:  # close() draws the last line: once, not twice
-                    bar.n = step
-                stopped = agreed_stop(request.name, world, device)
-                if rank == 0 and (step % args.checkpoint_every == 0 or step in (FIRST_CHECKPOINT, last) or stopped):
-                    checkpoint()
-                if step == last or stopped:
+                if loop.done(step, parts):  # the progress bar, a stop request, the checkpoint when due
                     break
-    bar.close()
-    if torch.distributed.is_initialized():
-        torch.distributed.barrier()  # no process tears the group down while another still talks to it
-        torch.distributed.destroy_process_group()
-    if rank == 0 and stopped:
-        again = shlex.join(["python", "train.py", *[a for a in argv if a != "--resume"], "--resume"])
-        print(f"stopped by {stopped} at step {step} of {last}; checkpoint {path}\nresume with: {again}",
-              file=sys.stderr)
-    if stopped:
-        raise SystemExit(130)
-    if rank == 0:
-        done = f"steps {first + 1} to {step}" if first else f"{step} steps"
-        print(f"{done} in {time.time() - start:.0f} s; checkpoint {path}")
+    loop.finish(argv, path)
     return path
-
-
-def agreed_stop(name, world, device):
-    """The signal's name once any process got one (all processes stop at the same step), else None."""
-    if world == 1:
-        return name
-    flag = torch.tensor([0.0 if name is None else 1.0], device=device)
-    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
-    return (name or "a signal to another process") if flag.item() else None
 
 
 if __name__ == "__main__":

@@ -6,7 +6,6 @@ import shlex
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -15,6 +14,7 @@ import torch
 import checkpoint
 import cli
 import policy
+import run_control
 import train
 from conftest import ROOT, TINY, run
 from envs import lasa
@@ -53,21 +53,25 @@ def final_weights(folder):
     return policy.load_checkpoint(folder / "ckpt", training=True)["model"]
 
 
+def signalled_at(step, name, args):
+    """train.py's main in a subprocess, with `args`, sent the signal `name` by itself after step `step` (through
+    train.main's on_step hook): the signal arrives at a known step, however fast the machine runs."""
+    code = ("import os, signal, sys, cli, train\n"
+            f"hook = lambda step: step == {step} and os.kill(os.getpid(), signal.{name})\n"
+            "cli.run(lambda: train.main(sys.argv[1:], on_step=hook))")
+    return subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
 def test_killed_and_resumed_run_equals_uninterrupted_run(tmp_path):
     args = [*LASA, "--method", "rmfp-x1", "--epochs", "3", "--checkpoint-every", "5"]
     whole, broken = tmp_path / "whole", tmp_path / "broken"
     run("train.py", *args, "--out", str(whole))
-    # start the same run, kill it hard once its first checkpoint exists, then resume it
-    process = subprocess.Popen([sys.executable, "train.py", *args, "--out", str(broken)], cwd=ROOT,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while not (broken / "ckpt").exists() and time.time() < deadline:
-        time.sleep(0.01)
-    os.kill(process.pid, signal.SIGKILL)
-    process.wait()
+    # the same run killed hard at step 7, two steps after its checkpoint at step 5, then resumed
+    result = signalled_at(7, "SIGKILL", [*args, "--out", str(broken)])
+    assert result.returncode == -signal.SIGKILL, result.stderr
     killed_at = policy.load_checkpoint(broken / "ckpt")["step"]
     total = policy.load_checkpoint(whole / "ckpt")["step"]
-    assert 0 < killed_at < total
+    assert killed_at == 5 and total > 7
     run("train.py", *args, "--out", str(broken), "--resume")
     resumed, uninterrupted = final_weights(broken), final_weights(whole)
     assert all(torch.equal(resumed[k], uninterrupted[k]) for k in uninterrupted)
@@ -216,18 +220,12 @@ def test_a_signal_checkpoints_the_current_step_and_the_printed_resume_equals_the
     args = [*LASA, "--method", "rmfp-v", "--epochs", "3", "--checkpoint-every", "5"]
     whole, stopped = tmp_path / "whole", tmp_path / "stopped"
     run("train.py", *args, "--out", str(whole))
-    process = subprocess.Popen([sys.executable, "train.py", *args, "--out", str(stopped)], cwd=ROOT,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while not (stopped / "ckpt").exists() and time.time() < deadline:
-        time.sleep(0.01)
-    process.send_signal(getattr(signal, name))
-    out, err = process.communicate(timeout=120)
-    assert process.returncode == 130 and "Traceback" not in err, err
+    result = signalled_at(7, name, [*args, "--out", str(stopped)])  # between two checkpoints
+    assert result.returncode == 130 and "Traceback" not in result.stderr, result.stderr
     step = policy.load_checkpoint(stopped / "ckpt")["step"]
     total = policy.load_checkpoint(whole / "ckpt")["step"]
-    assert 5 <= step < total and f"stopped by {name} at step {step} of {total}; checkpoint" in err
-    resume = shlex.split(err.split("resume with: ")[1].splitlines()[0])
+    assert step == 7 and f"stopped by {name} at step 7 of {total}; checkpoint" in result.stderr
+    resume = shlex.split(result.stderr.split("resume with: ")[1].splitlines()[0])
     assert resume[:2] == ["python", "train.py"] and resume[-1] == "--resume"
     run(*resume[1:])
     resumed, uninterrupted = final_weights(stopped), final_weights(whole)
@@ -305,13 +303,13 @@ def test_the_last_progress_line_is_printed_once(tmp_path):
 
 
 def test_threads_default_to_one_on_a_busy_machine_and_to_torchs_on_an_idle_one(monkeypatch):
-    default = train.TORCH_THREADS
+    default = run_control.TORCH_THREADS
     try:
         monkeypatch.setattr(os, "getloadavg", lambda: (1.7, 1.0, 1.0))
-        assert train.set_threads(None) == 1
+        assert run_control.set_threads(None) == 1
         monkeypatch.setattr(os, "getloadavg", lambda: (0.1, 0.1, 0.1))
-        assert train.set_threads(None) == default and train.set_threads(None, processes=2) == 1
-        assert train.set_threads(3) == 3
+        assert run_control.set_threads(None) == default and run_control.set_threads(None, processes=2) == 1
+        assert run_control.set_threads(3) == 3
     finally:
         torch.set_num_threads(default)
 
@@ -324,3 +322,17 @@ def test_lasa_trains_and_evaluates_without_any_other_tasks_simulator(tmp_path):
             f"eval.main(['--ckpt', {str(tmp_path)!r}, '--nfe', '1', '--threads', '1'])\n")
     result = run("-c", code)
     assert "RMF-x1" in result.stdout and (tmp_path / "eval.png").exists()
+
+
+def test_the_help_lists_the_tasks_and_a_tasks_defaults_from_envs():
+    import envs
+    assert ", ".join(envs.TASK_NAMES) in train.describe([])
+    text, task = train.describe(["--task", "lasa", "--help"]), envs.load("lasa")
+    assert f"--epochs {task.epochs}," in text and f"--prior {task.prior}," in text
+    assert f"--lambda-semi {task.lambda_semi:g}," in text and f"To/Tp/Ta {task.To}/{task.Tp}/{task.Ta}" in text
+
+
+def test_a_short_run_warms_up_over_a_quarter_of_its_steps_and_a_long_one_over_the_warmup():
+    short, long = train.warmup_cosine(500, 240), train.warmup_cosine(500, 2100)
+    assert short(59) == 1.0 and short(58) < 1.0 and short(239) < 0.01  # peak at step 60 of 240, then the decay
+    assert long(499) == 1.0 and long(498) < 1.0 and long(2099) < 1e-4
