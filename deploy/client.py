@@ -75,7 +75,10 @@ class PolicyClient:
         while True:
             left = deadline - time.monotonic()
             if left <= 0 or not self.socket.poll(int(1000 * left)):
-                raise TimeoutError(f"no reply from {self.address} within {self.timeout if timeout is None else timeout} s")
+                # a frame over the server's bound is not read: ZeroMQ drops its sender, who hears nothing
+                waited = self.timeout if timeout is None else timeout
+                raise TimeoutError(f"no reply from {self.address} within {waited} s (a request with a frame over the "
+                                   f"server's info()['limits']['max_frame_bytes'] gets none)")
             header, arrays = unpack(self.socket.recv_multipart())
             if header.get("id") != self.waiting:
                 continue  # a late reply to a request given up on

@@ -1,20 +1,42 @@
 """A policy server: python -m deploy.serve --ckpt runs/<run>/ckpt --port 5555 [--host 127.0.0.1], or --onnx policy.onnx.
 
-Answers observation -> chunk over ZeroMQ (a ROUTER socket at tcp://HOST:PORT; the framing is deploy/client.py's:
+Answers observation -> chunk over ZeroMQ (a ROUTER socket at tcp://HOST:PORT; the framing is deploy/wire.py's:
 a JSON header frame, then the arrays' raw bytes). HOST is 127.0.0.1 by default, so that only this machine is
 served; give --host 0.0.0.0 to serve a network you trust (there is no authentication). The policy runs in
 PyTorch (Policy, at the request's NFE or --nfe) or, with --onnx, as the graph deploy/export.py wrote (its NFE).
 
-Requests that wait together are answered by one batched call (at most --max-batch observations), each with
-its own a_0: drawn with torch.Generator().manual_seed(seed) when the request gives a seed, else from the
-server's generator (--seed). A malformed request (not our framing, arrays of the wrong shape or dtype, a
-missing camera) gets an error reply that names what is wrong, and the server goes on; a reply to a client
-that is gone is dropped by ZeroMQ (a ROUTER does not queue for unknown peers), so it costs nothing.
-Ctrl-C or SIGTERM stops the server.
+Requests that wait together are answered by batched calls of at most --max-batch observations (a request that
+holds more, up to --max-request-batch, is answered by a call of its own), each with its own a_0: drawn with
+torch.Generator().manual_seed(seed) when the request gives a seed, else from the server's generator (--seed).
+A malformed request (not our framing, arrays of the wrong shape or dtype, a missing camera) gets an error reply
+that names what is wrong, and the server goes on; a reply to a client that is gone is dropped by ZeroMQ (a
+ROUTER does not queue for unknown peers), so it costs nothing. Ctrl-C or SIGTERM stops the server.
 
-Exports: Args, TorchBackend, OnnxBackend, Server, main.
+Limits, so that no request holds the one serving loop for long and a client queued behind another is answered:
+  - a request holds at most --max-request-batch observations (256): one whose header declares more gets an
+    error reply naming the limit, from the header alone, before its arrays are read or the policy runs;
+  - each frame the socket accepts (ZeroMQ's MAXMSGSIZE, which bounds frames, not their count) is at most what
+    the largest allowed request needs: --max-request-batch x the largest observation's bytes (the state stack
+    To x obs_dim in float64, or one camera's To x H x W x 3 uint8), or HEADER_BYTES (64 KiB) for the header if
+    that is more. A larger frame is not read: ZeroMQ disconnects its sender, who gets no reply (a client reads
+    the bound in info()["limits"]["max_frame_bytes"]);
+  - one loop turn reads at most --max-batch messages and runs at most --max-batch observations (or one
+    request's), then answers; ZeroMQ's ROUTER reads its peers in turn, so a client's request waits behind at
+    most a bounded amount of others' work.
+A state that is not finite in float32, the precision the policy computes in (NaN, inf, or a float64 beyond
++-3.4e38), gets an error reply naming the field (obs['state']) and where: a sensor fault upstream, which the
+policy would answer with a finite, plausible chunk on its manifold (it does NaN, inf and 1e30 alike).
+A chunk that comes out not finite is refused too. Large finite values pass by default, as the normaliser gives
+no range to hold them to: it z-scores by the training mean and std, and a coordinate that was constant in
+training has its std clamped to 1e-6, so honest noise there reads as a z-score in the thousands (a bound on
+z-scores would refuse it), while no magnitude in the sensor's own units is absurd for every sensor (metres and
+micrometres). --max-abs-state X states that bound for a deployment (for an arm, its joints' range with a
+margin, in the observation's own units): a state with |x| > X is then refused as a sensor fault.
+
+Exports: HEADER_BYTES, Args, TorchBackend, OnnxBackend, Server, backend_of, main.
 """
 import dataclasses
+import math
 import signal
 import sys
 import threading
@@ -24,8 +46,12 @@ import torch
 
 import cli
 from checkpoint import find_checkpoint, load_checkpoint
+from deploy.wire import pack, read_arrays, read_header
 from policy import as_observation, policy_from_checkpoint
-from deploy.wire import pack, unpack
+
+HEADER_BYTES = 64 << 10
+"""the largest header frame the socket accepts where the arrays need less: a request's header names its arrays
+and a few numbers, well under 1 KiB; the rest is room for long camera names and a client's whitespace"""
 
 
 @dataclasses.dataclass
@@ -41,7 +67,14 @@ class Args:
     nfe: int = 1
     """network evaluations per chunk where a request names none (PyTorch only; a graph has its own)"""
     max_batch: int = 16
-    """most observations answered by one call"""
+    """most observations answered by one policy call, and most messages read per loop turn (a request that holds
+    more observations, up to --max-request-batch, is answered by a call of its own)"""
+    max_request_batch: int = 256
+    """most observations one request may hold: a header declaring more gets an error reply before its arrays are
+    read; it also bounds the frames the socket accepts (ZeroMQ's MAXMSGSIZE) to what such a request needs"""
+    max_abs_state: float = 0.0
+    """refuse a state with |x| above this, in the observation's own units, as a sensor fault (0: refuse only what
+    is not finite in float32; the server knows no sensor's range, see the module's docstring)"""
     seed: int = 0
     """seed of the server's generator, for requests without a seed"""
     threads: int = 0
@@ -84,17 +117,32 @@ class OnnxBackend:
 
 
 class Server:
-    """The request loop on a bound ROUTER socket; serve() until stop() (or `requests` answered, for tests)."""
+    """The request loop on a bound ROUTER socket; serve() until stop() (or `requests` answered, for tests).
 
-    def __init__(self, backend, info, host="127.0.0.1", port=5555, max_batch=16, seed=0):
+    max_batch, max_request_batch and max_abs_state are Args' --max-batch, --max-request-batch and --max-abs-state;
+    max_frame_bytes is the frame bound the socket was given (MAXMSGSIZE)."""
+
+    def __init__(self, backend, info, host="127.0.0.1", port=5555, max_batch=16, seed=0, max_request_batch=256,
+                 max_abs_state=0.0):
         import zmq
 
         self.zmq, self.backend, self.info, self.max_batch = zmq, backend, info, max_batch
+        self.max_request_batch, self.max_abs_state = max_request_batch, max_abs_state
         self.generator = torch.Generator().manual_seed(seed)
+        camera_sizes = {k: tuple(v) for k, v in info["cameras"].items()}
+        self.expected = {"state": ((info["horizons"]["observation"], info["obs_dim"]), ("float32", "float64")),
+                         **{k: ((info["horizons"]["observation"], *size, 3), ("uint8",)) for k, size in
+                            camera_sizes.items()}}
+        # the largest frame an allowed request needs: its largest array at the batch limit, in its widest dtype
+        widest = {"float32": 4, "float64": 8, "uint8": 1}
+        self.max_frame_bytes = max(HEADER_BYTES, *(max_request_batch * math.prod(shape) * max(widest[d] for d in dtypes)
+                                                   for shape, dtypes in self.expected.values()))
+        self.limits = {"max_batch": max_batch, "max_request_batch": max_request_batch,
+                       "max_frame_bytes": self.max_frame_bytes, "max_abs_state": max_abs_state or None}
         self.context = zmq.Context()
         self.socket = self.context.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.LINGER, 0)
-        self.socket.setsockopt(zmq.MAXMSGSIZE, 256 << 20)  # a larger message is dropped, not read
+        self.socket.setsockopt(zmq.MAXMSGSIZE, self.max_frame_bytes)  # a larger frame is not read: its peer is dropped
         address = f"tcp://{host}"
         if port == 0:
             self.port = self.socket.bind_to_random_port(address)
@@ -103,13 +151,21 @@ class Server:
             self.port = port
         self.address = f"{address}:{self.port}"
         self.stopping, self.answered = threading.Event(), 0
-        camera_sizes = {k: tuple(v) for k, v in info["cameras"].items()}
-        self.expected = {"state": ((info["horizons"]["observation"], info["obs_dim"]), ("float32", "float64")),
-                         **{k: ((info["horizons"]["observation"], *size, 3), ("uint8",)) for k, size in
-                            camera_sizes.items()}}
 
     def stop(self):
         self.stopping.set()
+
+    def check_batch(self, header):
+        """ValueError when the header declares more observations than --max-request-batch: read before the arrays,
+        so that an oversized request costs neither decoding nor a policy call."""
+        specs = header.get("obs")
+        if not isinstance(specs, dict):
+            return  # read_arrays names what is wrong
+        for name, spec in specs.items():
+            shape = spec.get("shape") if isinstance(spec, dict) else None
+            if isinstance(shape, list) and shape and isinstance(shape[0], int) and shape[0] > self.max_request_batch:
+                raise ValueError(f"obs[{name!r}] declares a batch of {shape[0]} observations; this server answers at "
+                                 f"most --max-request-batch = {self.max_request_batch} per request")
 
     def check(self, header, arrays):
         """The request's observation as the policy takes it, with its batch size; ValueError naming the field."""
@@ -133,7 +189,20 @@ class Server:
         nfe = header.get("nfe", self.backend.nfe)
         if not (isinstance(nfe, int) and 1 <= nfe <= 100):
             raise ValueError(f"'nfe' must be an integer from 1 to 100, got {nfe!r}")
-        obs = {k: np.ascontiguousarray(v, np.float32 if k == "state" else np.uint8) for k, v in arrays.items()}
+        with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf here, and is refused below
+            obs = {k: np.ascontiguousarray(v, np.float32 if k == "state" else np.uint8) for k, v in arrays.items()}
+        for name, a in obs.items():
+            if a.dtype.kind != "f":
+                continue
+            bad = ~np.isfinite(a)
+            if bad.any():
+                raise ValueError(f"obs[{name!r}] holds {int(bad.sum())} value(s) that are not finite in float32 (NaN, "
+                                 f"inf or beyond +-3.4e38), the first at {tuple(map(int, np.argwhere(bad)[0]))}: "
+                                 f"a sensor fault is refused, not answered")
+            if self.max_abs_state and (big := np.abs(a) > self.max_abs_state).any():
+                raise ValueError(f"obs[{name!r}] holds {int(big.sum())} value(s) beyond --max-abs-state = "
+                                 f"{self.max_abs_state:g}, the first {float(a[big][0]):g} at "
+                                 f"{tuple(map(int, np.argwhere(big)[0]))}: a sensor fault is refused, not answered")
         return (obs if len(obs) > 1 else obs["state"]), batch, seed, nfe
 
     def reply(self, peer, header, arrays=()):
@@ -142,22 +211,27 @@ class Server:
         except self.zmq.Again:  # the peer's queue is full (or it is gone): drop the reply
             pass
 
-    def answer(self, batch):
-        """One policy call for the valid requests of `batch` [(peer, frames)], grouped by NFE; errors by reply."""
-        valid = []
-        for peer, frames in batch:
-            rid = None
-            try:
-                header, arrays = unpack(frames)
-                rid = header.get("id")
-                if header.get("info"):
-                    self.reply(peer, {"id": rid, "info": self.info})
-                    continue
-                valid.append((peer, rid, *self.check(header, arrays)))
-            except Exception as error:  # a bad request is answered, never fatal
-                self.reply(peer, {"id": rid, "error": str(error)})
-        for nfe in sorted({v[-1] for v in valid}):
-            group = [v for v in valid if v[-1] == nfe]
+    def admit(self, peer, frames):
+        """A valid request (peer, id, obs, batch, seed, nfe) of a message, or None once it is answered: an info
+        request, or an error reply naming what is wrong (a bad request is answered, never fatal)."""
+        rid = None
+        try:
+            header = read_header(frames)
+            rid = header.get("id")
+            if header.get("info"):
+                self.reply(peer, {"id": rid, "info": {**self.info, "limits": self.limits}})
+                return None
+            self.check_batch(header)
+            return (peer, rid, *self.check(header, read_arrays(header, frames)))
+        except Exception as error:
+            self.reply(peer, {"id": rid, "error": str(error)})
+            return None
+
+    def answer(self, requests):
+        """One policy call per NFE for the admitted `requests`; a failure, or a chunk that is not finite, is answered
+        by an error reply."""
+        for nfe in sorted({v[-1] for v in requests}):
+            group = [v for v in requests if v[-1] == nfe]
             a0 = torch.cat([self.backend.initial_point(n, self.generator if seed is None else
                                                        torch.Generator().manual_seed(seed))
                             for _, _, _, n, seed, _ in group])
@@ -174,25 +248,40 @@ class Server:
             for peer, rid, _, n, _, _ in group:
                 chunk = chunks[start:start + n]
                 start += n
+                if not np.isfinite(chunk).all():  # never a command the arm could act on
+                    self.reply(peer, {"id": rid, "error": "the policy's chunk is not finite"})
+                    continue
                 self.reply(peer, {"id": rid, "chunk": {"shape": list(chunk.shape), "dtype": "float64"}}, [chunk])
                 self.answered += 1
 
     def serve(self, requests=None, poll_ms=100):
-        """Answer requests until stop() or until `requests` chunks are answered."""
+        """Answer requests until stop() or until `requests` chunks are answered.
+
+        Each turn reads at most --max-batch messages and answers the valid ones by calls of at most --max-batch
+        observations in all; a request that would overflow the call waits, already read, as the next turn's first
+        (alone in its call when it holds more than --max-batch). So a turn's work is bounded whatever is queued."""
         poller = self.zmq.Poller()
         poller.register(self.socket, self.zmq.POLLIN)
+        held = None  # an admitted request that did not fit the last call
         try:
             while not self.stopping.is_set() and (requests is None or self.answered < requests):
-                if not poller.poll(poll_ms):
+                if held is None and not poller.poll(poll_ms):
                     continue
-                batch = []
-                while len(batch) < self.max_batch:
+                call, size, held = ([held], held[3], None) if held else ([], 0, None)
+                for _ in range(self.max_batch):
                     try:
                         peer, *frames = self.socket.recv_multipart(self.zmq.NOBLOCK)
                     except self.zmq.Again:
                         break
-                    batch.append((peer, frames))
-                self.answer(batch)
+                    request = self.admit(peer, frames)
+                    if request is None:
+                        continue
+                    if call and size + request[3] > self.max_batch:
+                        held = request
+                        break
+                    call.append(request)
+                    size += request[3]
+                self.answer(call)
         finally:
             self.socket.close(0)
             self.context.term()
@@ -223,8 +312,13 @@ def main(argv=None):
         raise ValueError("--ckpt (a checkpoint or run folder) or --onnx (an exported graph) is required")
     if args.max_batch < 1:
         raise ValueError(f"--max-batch must be at least 1, got {args.max_batch}")
+    if args.max_request_batch < 1:
+        raise ValueError(f"--max-request-batch must be at least 1, got {args.max_request_batch}")
+    if not args.max_abs_state >= 0:
+        raise ValueError(f"--max-abs-state must be 0 (no bound) or positive, got {args.max_abs_state}")
     backend, info = backend_of(args)
-    server = Server(backend, info, args.host, args.port, args.max_batch, args.seed)
+    server = Server(backend, info, args.host, args.port, args.max_batch, args.seed, args.max_request_batch,
+                    args.max_abs_state)
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     print(f"serving {info['method']} ({backend.name}, NFE {backend.nfe}) at {server.address}", flush=True)
     try:

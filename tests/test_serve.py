@@ -1,6 +1,11 @@
 """deploy/serve.py and deploy/client.py on a real loopback socket: replies equal Policy's chunks for the same seeds, batched
-or not; malformed and wrongly shaped requests get error replies naming the field and the server goes on; a client
-that vanishes costs nothing; AsyncChunks asks ahead and switches chunks at the right entries. Every wait is bounded."""
+or not; malformed and wrongly shaped requests, observations that are not finite and batches over the request limit get
+error replies naming the field (or the limit) and the server goes on; a frame over the socket's bound is not read;
+requests that wait together are answered by calls of at most --max-batch observations; a client that vanishes costs
+nothing; AsyncChunks asks ahead and switches chunks at the right entries. Every wait is bounded, as a failure guard
+only: no assertion counts on how fast the server or the threads run, or in which order requests arrive."""
+import contextlib
+import json
 import selectors
 import signal
 import subprocess
@@ -28,17 +33,25 @@ def lasa_run(tmp_path_factory):
     return folder
 
 
+@contextlib.contextmanager
+def serving(instance):
+    """`instance` (a serve.Server) serving in a thread of this process until the block ends."""
+    thread = threading.Thread(target=instance.serve, daemon=True)
+    thread.start()
+    try:
+        yield instance
+    finally:
+        instance.stop()
+        thread.join(TIMEOUT)
+    assert not thread.is_alive()
+
+
 @pytest.fixture
 def server(lasa_run):
     """A server of the tiny LASA policy in a thread of this process, on a free loopback port."""
     backend, info = serve.backend_of(serve.Args(ckpt=str(lasa_run)))
-    instance = serve.Server(backend, info, port=0, max_batch=8)
-    thread = threading.Thread(target=instance.serve, daemon=True)
-    thread.start()
-    yield instance
-    instance.stop()
-    thread.join(TIMEOUT)
-    assert not thread.is_alive()
+    with serving(serve.Server(backend, info, port=0, max_batch=8)) as instance:
+        yield instance
 
 
 def observation(batch=1, seed=0):
@@ -47,7 +60,6 @@ def observation(batch=1, seed=0):
 
 def raw_request(address, frames):
     """Send raw frames from a fresh DEALER and return the decoded reply header."""
-    import json
     socket = zmq.Context.instance().socket(zmq.DEALER)
     socket.setsockopt(zmq.LINGER, 0)
     socket.connect(address)
@@ -68,13 +80,13 @@ def test_replies_equal_the_policy_for_the_same_seed_batched_or_not(server, lasa_
     clients = [PolicyClient(server.address, TIMEOUT) for _ in range(4)]
     try:
         assert clients[0].info()["horizons"]["prediction"] == 16
-        for i, client in enumerate(clients):  # four requests in flight at once: answered by one batched call
+        for i, client in enumerate(clients):  # four requests in flight at once: batched as they happen to arrive
             client.send(observation(i + 1, seed=i), seed=10 + i)
         for i, client in enumerate(clients):
             expected = policy(observation(i + 1, seed=i), 1, torch.Generator().manual_seed(10 + i))
             chunk = client.receive()
             assert chunk.shape == (i + 1, 16, 3)
-            assert np.abs(chunk - expected).max() < 1e-5  # float32 sums in another order in a batch of 10
+            assert np.abs(chunk - expected).max() < 1e-5  # float32 sums in another order in a batch of up to 8
             assert np.abs(np.linalg.norm(chunk, axis=-1) - 1).max() < 1e-6
         two = clients[0](observation(), nfe=2, seed=3)
         assert np.abs(two - policy(observation(), 2, torch.Generator().manual_seed(3))).max() < 1e-6
@@ -122,6 +134,139 @@ def test_a_vanished_client_costs_nothing(server):
             client.receive()
     finally:
         client.close()
+
+
+def state_request(state, rid=1):
+    """The frames of a request for the state stack `state`, in its own dtype (PolicyClient sends float32)."""
+    return pack({"id": rid, "obs": {"state": {"shape": list(state.shape), "dtype": str(state.dtype)}}}, [state])
+
+
+@pytest.mark.parametrize("value, dtype", [(np.nan, np.float32), (np.inf, np.float32), (-np.inf, np.float64),
+                                          (1e300, np.float64)])  # 1e300: finite in float64, inf in the policy's float32
+def test_an_observation_that_is_not_finite_gets_an_error_naming_the_field_and_the_server_goes_on(server, value, dtype):
+    state = observation(3).astype(dtype)
+    state[1, 0, 2] = value
+    header = raw_request(server.address, state_request(state))
+    assert "obs['state']" in header["error"] and "not finite" in header["error"] and "(1, 0, 2)" in header["error"]
+    assert "chunk" not in header
+    client = PolicyClient(server.address, TIMEOUT)
+    try:
+        assert client(observation()).shape == (1, 16, 3)
+    finally:
+        client.close()
+
+
+def test_max_abs_state_refuses_a_state_beyond_it_as_a_sensor_fault(lasa_run):
+    backend, info = serve.backend_of(serve.Args(ckpt=str(lasa_run)))
+    with serving(serve.Server(backend, info, port=0, max_abs_state=10.0)) as instance:
+        client = PolicyClient(instance.address, TIMEOUT)
+        try:
+            state = observation(2)
+            state[0, 1, 0] = -1e30
+            with pytest.raises(ServerError, match=r"obs\['state'\] holds 1 value\(s\) beyond --max-abs-state = 10"):
+                client(state)
+            state[0, 1, 0] = -9.0  # within the bound: answered
+            assert client(state).shape == (2, 16, 3)
+        finally:
+            client.close()
+
+
+def test_a_batch_over_the_request_limit_gets_an_error_at_once_and_the_next_client_is_answered(server):
+    assert server.max_request_batch == serve.Args().max_request_batch == 256
+    big, small = PolicyClient(server.address, TIMEOUT), PolicyClient(server.address, TIMEOUT)
+    try:
+        big.send(observation(257))
+        small.send(observation(), seed=1)  # right behind it
+        with pytest.raises(ServerError, match=r"obs\['state'\] declares a batch of 257 .*--max-request-batch = 256"):
+            big.receive()
+        assert small.receive().shape == (1, 16, 3)
+        assert big(observation(2)).shape == (2, 16, 3)  # the big client too goes on
+    finally:
+        big.close()
+        small.close()
+    # from the header alone: 200,000 observations declared without their bytes are refused for the batch, not the bytes
+    header = raw_request(server.address, [json.dumps(
+        {"id": 7, "obs": {"state": {"shape": [200000, 2, 3], "dtype": "float32"}}}).encode(), b""])
+    assert header["id"] == 7 and "declares a batch of 200000" in header["error"] and "bytes" not in header["error"]
+
+
+def test_a_frame_over_the_socket_bound_is_not_read_and_the_server_goes_on(server):
+    """The bound is what the largest allowed request needs: 256 float64 state stacks (2 x 3), or the header's 64 KiB."""
+    from zmq.utils.monitor import recv_monitor_message
+    client = PolicyClient(server.address, TIMEOUT)
+    try:
+        limits = client.info()["limits"]
+        bound = max(serve.HEADER_BYTES, 256 * 2 * 3 * 8)
+        assert limits["max_frame_bytes"] == server.max_frame_bytes == bound
+        assert limits["max_request_batch"] == 256 and limits["max_batch"] == 8
+        largest = raw_request(server.address, state_request(observation(256).astype(np.float64)))
+        assert largest["chunk"]["shape"] == [256, 16, 3]  # the largest allowed request fits
+    finally:
+        client.close()
+
+    def info_request(size):  # an info request padded with spaces (still JSON) to `size` bytes
+        return [b'{"id": 3, "info": true}'.ljust(size)]
+
+    assert "info" in raw_request(server.address, info_request(bound))  # a frame of the bound is read
+    socket = zmq.Context.instance().socket(zmq.DEALER)
+    socket.setsockopt(zmq.LINGER, 0)
+    monitor = socket.get_monitor_socket(zmq.EVENT_DISCONNECTED)
+    try:
+        socket.connect(server.address)
+        socket.send_multipart(info_request(bound + 1))
+        # one byte more is not read: ZeroMQ drops the connection, and no reply comes
+        assert monitor.poll(int(1000 * TIMEOUT)), "the server read a frame over its bound"
+        assert recv_monitor_message(monitor)["event"] == zmq.EVENT_DISCONNECTED
+        assert not socket.poll(0)
+    finally:
+        socket.disable_monitor()
+        monitor.close(0)
+        socket.close(0)
+    client = PolicyClient(server.address, TIMEOUT)
+    try:
+        assert client(observation()).shape == (1, 16, 3)
+    finally:
+        client.close()
+
+
+class Recording(serve.TorchBackend):
+    """The PyTorch backend, recording how many observations each policy call takes."""
+
+    def __init__(self, backend):
+        super().__init__(backend.policy, backend.nfe)
+        self.calls = []
+
+    def run(self, obs, a0, nfe):
+        self.calls.append(len(a0))
+        return super().run(obs, a0, nfe)
+
+
+def test_requests_waiting_together_are_answered_by_calls_of_at_most_max_batch_observations(lasa_run):
+    backend, info = serve.backend_of(serve.Args(ckpt=str(lasa_run)))
+    recording = Recording(backend)
+    instance = serve.Server(recording, info, port=0, max_batch=8, max_request_batch=32)
+    sizes = [20, 3, 3, 3, 3, 3]
+    clients = [PolicyClient(instance.address, TIMEOUT) for _ in sizes]
+    try:
+        for client, n in zip(clients, sizes):  # sent before the server reads any, so that (some) wait together
+            client.send(observation(n, seed=n))
+        with serving(instance):
+            for client, n in zip(clients, sizes):
+                assert client.receive().shape == (n, 16, 3)
+    finally:
+        for client in clients:
+            client.close()
+    # however they arrived and were grouped: each call holds at most 8 observations, or the request of 20 alone,
+    # and every observation is run once
+    assert all(n <= 8 or n == 20 for n in recording.calls), recording.calls
+    assert sum(recording.calls) == sum(sizes)
+
+
+def test_limits_must_be_positive():
+    with pytest.raises(ValueError, match="--max-request-batch"):
+        serve.main(["--ckpt", "unused", "--max-request-batch", "0"])
+    with pytest.raises(ValueError, match="--max-abs-state"):
+        serve.main(["--ckpt", "unused", "--max-abs-state", "-1"])
 
 
 class Counting:
