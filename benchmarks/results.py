@@ -1,0 +1,272 @@
+"""Result files and the page rendered from them: python -m benchmarks.results [--check].
+
+Every table and figure script ends with `record(name, ...)`, which writes results/<name>.json (atomically): the
+numbers (rows of {method, nfe, metric: value, metric_seeds: [...]}) beside the paper's, the exact commands, the
+full commit the runs were trained at (and whether the tracked files differed from it), the seeds, the budget, the
+episodes, the wall time with the load average during the run, the machine, and a fingerprint of the code the numbers
+depend on: for each file (the method, network, manifold and prior, policy, train.py, eval.py, the run control, the
+task's env module and expert, the script) a hash of its code with docstrings and comments left out, so that a
+reworded docstring changes nothing.
+
+`python -m benchmarks.results` writes RESULTS.md from results/*.json, a section per file in SECTIONS' order: the
+command, commit, budget, machine and wall time, our table beside the paper's values (mean ± standard deviation over
+training seeds where there are several), the figure, and the notes, whose figures are format fields filled from the
+JSON ("{rows[0][dtw]:.3f}"), never typed. A section whose fingerprint no longer matches the code is marked stale
+with the files that changed; a table of SECTIONS with no result file is listed as not measured at this code.
+`--check` exits 1 when RESULTS.md is not what it would render (a CI test runs it).
+
+Exports: ROOT, RESULTS, SECTIONS, CORE, fingerprint, changed_files, LoadSampler, Metric, record, render, Args,
+main.
+"""
+import ast
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import platform
+import statistics
+import subprocess
+import sys
+import threading
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "results"
+PAGE = ROOT / "RESULTS.md"
+
+# the code every trained and evaluated number depends on; a table adds its task's env module, expert and script
+CORE = ("manifolds.py", "priors.py", "nets.py", "rfmp.py", "rmfp.py", "rdp.py", "policy.py", "checkpoint.py",
+        "train.py", "eval.py", "run_control.py", "envs/__init__.py")
+
+# the page's sections in order: result name -> (title, the command that measures it)
+SECTIONS = {
+    "table1_lasa": ("Table I: spherical LASA", "python -m benchmarks.lasa_table"),
+    "table2_pusht": ("Table II: spherical Push-T", "python -m benchmarks.pusht_table"),
+    "pusht_budget": ("Push-T against the training budget", "python -m benchmarks.pusht_budget"),
+    "table3_kitchen": ("Table III: Franka Kitchen", "python -m benchmarks.kitchen_table"),
+    "table4_toolhang": ("Table IV: Robomimic Tool Hang", "python -m benchmarks.robomimic_table --task toolhang"),
+    "toolhang_budget": ("Tool Hang against the training budget", "python -m benchmarks.robomimic_budget --task toolhang"),
+    "table5_transport": ("Table V: Robomimic Transport", "python -m benchmarks.robomimic_table --task transport"),
+    "transport_budget": ("Transport against the training budget",
+                         "python -m benchmarks.robomimic_budget --task transport"),
+    "lift": ("Robomimic Lift (not in the paper: the pipeline learns)", "python -m benchmarks.robomimic_table --task lift"),
+    "can": ("Robomimic Can (not in the paper: the pipeline learns)", "python -m benchmarks.robomimic_table --task can"),
+    "latency": ("Speed: one chunk's latency", "python -m benchmarks.latency"),
+    "train_step": ("Speed: one training step", "python -m benchmarks.train_step"),
+}
+
+
+def _code_of(source):
+    """The code of a Python source with its docstrings (and every other bare string statement, such as the field
+    docstrings of a dataclass) and its comments left out, in ast.unparse's canonical layout."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(body, list):
+            kept = [s for s in body if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant)
+                                            and isinstance(s.value.value, str))]
+            node.body = kept or [ast.Pass()]
+    return ast.unparse(tree)
+
+
+def fingerprint(files, root=None):
+    """{path: sha256 of its code (docstrings and comments left out)[:16]} for files relative to root (the
+    repository's by default); a missing file maps to None."""
+    prints = {}
+    for name in files:
+        path = pathlib.Path(root or ROOT) / name
+        prints[name] = (hashlib.sha256(_code_of(path.read_text()).encode()).hexdigest()[:16]
+                        if path.is_file() else None)
+    return prints
+
+
+def changed_files(recorded, root=None):
+    """The files of a recorded fingerprint whose code is not what it was (or which are gone)."""
+    now = fingerprint(recorded, root)
+    return [name for name, value in recorded.items() if now[name] != value]
+
+
+def _git(*args):
+    try:
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
+class LoadSampler:
+    """The machine's 1-minute load average sampled every `every` seconds on a thread while a run lasts, and its
+    wall time: with LoadSampler() as load: ...; load.summary() -> {"wall_s", "load_average": {min, mean, max}}."""
+
+    def __init__(self, every=30.0):
+        self.every, self.samples, self.stop = every, [], threading.Event()
+
+    def _sample(self):
+        try:
+            self.samples.append(os.getloadavg()[0])
+        except (AttributeError, OSError):
+            pass
+
+    def _run(self):
+        while not self.stop.wait(self.every):
+            self._sample()
+
+    def __enter__(self):
+        self.start = time.time()
+        self._sample()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join()
+        self._sample()
+        self.wall_s = time.time() - self.start
+
+    def summary(self):
+        load = ({"min": min(self.samples), "mean": statistics.fmean(self.samples), "max": max(self.samples)}
+                if self.samples else None)
+        return {"wall_s": round(self.wall_s, 1), "load_average": load}
+
+
+def machine():
+    import torch
+    return {"system": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__}
+
+
+@dataclasses.dataclass
+class Metric:
+    key: str
+    """the rows' key of the value"""
+    label: str
+    """the column's heading"""
+    format: str = ".3f"
+    """format spec of a value"""
+
+
+def record(name, *, rows, metrics, commands, seeds, budget, code, paper=(), episodes=None, timing=None, figure=None,
+           notes=(), extra=None, results=RESULTS):
+    """Write results/<name>.json; returns its path.
+
+    rows: [{"method": str, "nfe": int, <metric key>: mean value, "<key>_seeds": [one value per seed]?, ...}];
+    paper: the paper's rows in the same layout; metrics: [Metric]; commands: the exact commands, in order;
+    code: the files the numbers depend on (CORE is added); timing: LoadSampler.summary(); notes: sentences whose
+    figures are format fields of this JSON."""
+    from atomic import write_atomically
+
+    files = sorted({*CORE, *code})
+    head, dirty = _git("rev-parse", "HEAD"), _git("status", "--porcelain", "--untracked-files=no", "--", *files)
+    data = {"name": name, "commit": head, "dirty": bool(dirty), "code": fingerprint(files), "commands": list(commands),
+            "seeds": list(seeds), "budget": budget, "episodes": episodes, "metrics": [dataclasses.asdict(m) for m in metrics],
+            "rows": list(rows), "paper": list(paper), "timing": timing, "machine": machine(), "figure": figure,
+            "notes": list(notes), "written": time.strftime("%Y-%m-%d %H:%M:%S %Z"), **(extra or {})}
+    _render_notes(data)  # a note that does not format fails here, not on the page
+    path = pathlib.Path(results) / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomically(path, lambda f: f.write((json.dumps(data, indent=1) + "\n").encode()))
+    return path
+
+
+def _render_notes(data):
+    return [note.format(**data) for note in data.get("notes", [])]
+
+
+def _cell(row, metric):
+    if row is None or metric["key"] not in row or row[metric["key"]] is None:
+        return "–"
+    value = format(row[metric["key"]], metric["format"])
+    spread = row.get(f"{metric['key']}_seeds")
+    if spread and len(spread) > 1:
+        value += f" ± {format(statistics.stdev(spread), metric['format'])}"
+    return value
+
+
+def table(data):
+    """Our rows beside the paper's: a line per method, a column per NFE and metric, the paper's value in brackets."""
+    metrics, rows = data["metrics"], data["rows"]
+    paper = {(r["method"], r.get("nfe")): r for r in data.get("paper", [])}
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    nfes = list(dict.fromkeys(r.get("nfe") for r in rows))
+    heads = [f"{m['label']} NFE {n}" if n is not None else m["label"] for n in nfes for m in metrics]
+    lines = ["| method | " + " | ".join(heads) + " |", "|---" * (len(heads) + 1) + "|"]
+    ours = {(r["method"], r.get("nfe")): r for r in rows}
+    for method in methods:
+        cells = []
+        for n in nfes:
+            for m in metrics:
+                cell = _cell(ours.get((method, n)), m)
+                theirs = paper.get((method, n))
+                if theirs is not None and theirs.get(m["key"]) is not None:
+                    cell += f" ({format(theirs[m['key']], m['format'])})"
+                cells.append(cell)
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def section(name, data, root=None):
+    title = SECTIONS.get(name, (data.get("title", name),))[0]
+    changed = changed_files(data["code"], root)
+    lines = [f"## {title}", ""]
+    if changed:
+        lines += [f"**Stale**: measured on code that has since changed ({', '.join(changed)}); re-run "
+                  f"`{SECTIONS.get(name, ('', data['commands'][0]))[1]}` to bring it up to date.", ""]
+    elif data.get("dirty"):
+        lines += ["**Measured on uncommitted changes** to the files below (the commit does not hold them).", ""]
+    timing = data.get("timing") or {}
+    load = timing.get("load_average")
+    lines += ["Commands:", "", "```", *data["commands"], "```", "",
+              f"- commit `{data['commit']}`; seeds {', '.join(map(str, data['seeds']))}; budget: {data['budget']}"
+              + (f"; {data['episodes']} episodes per score" if data.get("episodes") else ""),
+              f"- {data['machine']['cpus']} CPUs ({data['machine']['processor']}), torch {data['machine']['torch']}"
+              + (f"; wall time {timing['wall_s'] / 60:.1f} min" if timing.get("wall_s") else "")
+              + (f", load average {load['min']:.1f}–{load['max']:.1f} (mean {load['mean']:.1f})" if load else ""),
+              "", "Ours" + (", the paper's in brackets" if data.get("paper") else "") +
+              (" (mean ± standard deviation over the training seeds)" if len(data["seeds"]) > 1 else "") + ":", "",
+              table(data), ""]
+    if data.get("figure"):
+        lines += [f"![{title}]({data['figure']})", ""]
+    lines += [f"- {note}" for note in _render_notes(data)]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def render(results=RESULTS, root=None):
+    """The text of RESULTS.md from the result files."""
+    files = {p.stem: json.loads(p.read_text()) for p in sorted(pathlib.Path(results).glob("*.json"))}
+    order = [n for n in SECTIONS if n in files] + sorted(n for n in files if n not in SECTIONS)
+    missing = [n for n in SECTIONS if n not in files]
+    parts = ["# Results", "",
+             "Written by `python -m benchmarks.results` from the result files in `results/`, which the benchmark "
+             "scripts write; do not edit it by hand (CI checks it with `--check`). Each section names the commit its "
+             "runs were trained at; one whose code has changed since is marked stale. Earlier, hand-written versions "
+             "of this page are in git's history.", ""]
+    if missing:
+        parts += ["Not measured at this code yet: " + "; ".join(f"{SECTIONS[n][0]} (`{SECTIONS[n][1]}`)"
+                                                               for n in missing) + ".", ""]
+    return "\n".join(parts) + "\n" + "\n".join(section(n, files[n], root) for n in order)
+
+
+@dataclasses.dataclass
+class Args:
+    check: bool = False
+    """write nothing; exit 1 when RESULTS.md is not what results/*.json render"""
+
+
+def main(argv=None):
+    import cli
+    args = cli.parse(Args, sys.argv[1:] if argv is None else list(argv), description=__doc__)
+    text = render()
+    if args.check:
+        if not PAGE.exists() or PAGE.read_text() != text:
+            print("RESULTS.md is not what results/*.json render: run python -m benchmarks.results", file=sys.stderr)
+            return 1
+        print("RESULTS.md is up to date")
+        return 0
+    PAGE.write_text(text)
+    print(f"written: {PAGE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
