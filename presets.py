@@ -1,15 +1,17 @@
 """The paper's training budgets, one flag away: `python train.py --task pusht --preset paper --data FILE`.
 
 PRESETS = {preset: {task: {train.py option: value}}}, today only "paper", for the tasks of the paper's tables:
-lasa (Table I), pusht (II), kitchen (III), toolhang (IV), transport (V). The other tasks have none: lift and can
-(Robomimic tasks the paper does not report), yam (the arm of Sec. IV-C) and lerobot. `apply(args, given)` fills
-an Args (train.py) from its preset: an option given on the command line keeps its value, and one the preset
-leaves out keeps the task's default (λ_semi, the prior and the horizons: already the paper's).
+lasa (Table I), pusht (II), kitchen (III), toolhang (IV), transport (V). It sets the UNet's widths, the batch,
+epochs, learning rate, weight decay, EMA and warm-up, Transport's cameras and the human demonstrations' path under
+data/. The other tasks have none, and --preset paper refuses them by name: lift and can (Robomimic tasks the paper
+does not report), yam (the arm of Sec. IV-C) and lerobot. `apply(args, given)` fills an Args (train.py) from its
+preset: an option given on the command line keeps its value, and one the preset leaves out keeps the task's
+default (λ_semi, the prior and the horizons: already the paper's).
 
 Where each value comes from, in this order:
-- the paper itself (../shared/paper/rmfp.tex): AdamW, a 500-step linear warm-up then a cosine decay, an EMA of the
-  weights (Sec. III-C); Diffusion Policy's 1-D conditional UNet (Sec. III-C); 600 epochs on LASA (Sec. IV-B-1);
-  camera observations on Transport (Sec. IV-B-5, Fig. 3c);
+- the paper itself: AdamW, a 500-step linear warm-up then a cosine decay, an EMA of the weights (Sec. III-C);
+  Diffusion Policy's 1-D conditional UNet (Sec. III-C); 600 epochs on LASA (Sec. IV-B-1); camera observations on
+  Transport (Sec. IV-B-5, Fig. 3c);
 - "Batch sizes and epoch budgets follow Ding et al." (Sec. III-C): the code Ding et al. released with RFMP,
   github.com/mrdinghr/fast-flow-based-robot-motion-policy (DING below): its configs
   examples/rfmp/*/refcond_rfm_*.yaml (batch 256, lr 1e-4, weight decay 1e-3, ema_decay 0.999) and its training
@@ -18,19 +20,24 @@ Where each value comes from, in this order:
 - Diffusion Policy's configs, github.com/real-stanford/diffusion_policy (DP below), where DING has no task
   (Franka Kitchen): diffusion_policy/config/train_diffusion_unet_lowdim_workspace.yaml.
 
-What train.py cannot express, and the nearest it takes (the README's "Reproducing the paper's budgets" repeats it):
+What train.py cannot express, and the nearest it takes:
 - EMA: DING's EMA is train.py's, min(ema_decay, (1 + k) / (10 + k)) at step k (manifm/ema.py), so ema_decay is
   its value exactly. DP's EMAModel warms up as 1 - (1 + k)^-0.75 up to max_value 0.9999 (reached at 215k steps);
   on Kitchen the preset takes ema_decay = 0.9999, which our warm-up reaches at 90k steps instead.
 - the schedule: DING runs torch's CosineAnnealingLR over 10^6 iterations with no warm-up (so its rate barely
-  decays in 50 epochs); the paper states the 500-step warm-up and cosine that train.py runs, to 0 at the run's end.
+  decays in 50 epochs); the paper states the 500-step warm-up and cosine that train.py runs, to 0 at the run's end,
+  as DP does.
+- Push-T: DING's Sphere Push-T config (camera observations) has batch 8 under a cap of 10^6 steps; the preset
+  keeps its 600 epochs at the batch 256 of DING's other configs (--batch-size 8 gives DING's batch: 600 epochs are
+  then 1.9M steps).
 - AdamW's betas: torch's (0.9, 0.999), as DING; DP uses (0.95, 0.999). Random crops of the camera frames (DING and
-  DP: 76 of 84 pixels), DP's per-epoch validation and its top-k checkpoints by rollout score: not done here.
+  DP: 76 of 84 pixels), DP's per-epoch validation and its top-k checkpoints by rollout score: not done here;
+  eval.py scores the last EMA weights.
 - DING trains on robomimic's 90% `train` mask of low_dim_v141.hdf5 (robosuite 1.4.1); train.py reads every demo of
   robomimic's robosuite-1.5 files (`*_v15.hdf5`).
 
-Data: the human demonstrations under one root, data/, each in its own project's layout; README names how to fetch
-each. LASA's shapes are bundled (the paper's ten characters are envs/lasa.py's BENCHMARK; --data picks one).
+Data: the human demonstrations under one root, data/, each in its own project's layout; docs/usage.md says how to
+fetch each. LASA's shapes are bundled (the paper's ten characters are envs/lasa.py's BENCHMARK; --data picks one).
 Exports: PRESETS, apply.
 """
 import dataclasses

@@ -13,7 +13,7 @@ level, abar = 1 (`sampling_levels`), on one of two grids:
     "trailing"               T - 1 - round(j T / K): [99] at K = 1, [99, 49] at K = 2; the first evaluation sees
                              the level its input was drawn at, but DP's a1_hat there divides by sqrt(abar_99) =
                              5e-4, and its samples stay as poor at 10 NFEs as at 1.
-On LASA (RESULTS.md) leading is the better grid in 5 of the 8 (method, NFE) cells of DP and RDP-eps, trailing in
+On LASA (`git show ae17340:RESULTS.md`) leading is the better grid in 5 of the 8 (method, NFE) cells of DP and RDP-eps, trailing in
 DP's at 1 NFE and, by less, RDP-eps's at 5 and 10.
 
 DP, on the ambient coordinates taken as a Euclidean space (then Pi_M onto a curved M):

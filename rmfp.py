@@ -123,7 +123,7 @@ class RMFP:
     def weight(self, tau):
         """The pole weight w(tau) where the head needs it, else None. Sec. III-B-2: the endpoint head of Eq. (11)
         divides by 1 - s and so needs w; the velocity head has no denominator and, as the paper says, no w
-        (weight_velocity=True applies it there too, as this code did before; measured in RESULTS.md)."""
+        (weight_velocity=True applies it there too, as this code did before; measured in `git show ae17340:RESULTS.md`)."""
         return pole_weight(tau, self.eps) if self.weighted else None
 
     def draw(self, shape, dtype=torch.float32, device=None):

@@ -6,8 +6,8 @@ latency and one training step on a CUDA device.
 Each check is a function; the run prints a table of check / result / figure and writes every result to
 <out>/gpu_check.json (the training runs, each command's log and the synthetic dataset stay in <out>/):
     environment  torch, CUDA and cuDNN, the card, NCCL
-    lasa         train.py --task lasa --device D --max-steps N, then eval.py at 1 NFE (on the CPU: eval.py has no
-                 device option) and the same rollouts with the checkpoint's policy on D (Policy.to)
+    lasa         train.py --task lasa --device D --max-steps N, then eval.py at 1 NFE on the CPU (its default
+                 --device) against the same rollouts with the checkpoint's policy on D (Policy.to)
     toolhang     train.py --task toolhang --device D on a synthetic dataset in robomimic's layout (random numbers
                  written by envs.robomimic.write_hdf5: no simulator, no minutes of recording by the expert)
     torchrun     torchrun --standalone --nproc_per_node 1 train.py --task lasa --device cuda (train.py starts the
@@ -342,7 +342,7 @@ def main(argv=None):
         print(f"error: --device cuda, but torch {torch.__version__} sees no CUDA device (its CUDA build: "
               f"{torch.version.cuda}); --device cpu checks this script on the CPU", file=sys.stderr)
         raise SystemExit(2)
-    from train import set_threads
+    from run_control import set_threads
 
     set_threads(None)  # as train.py: one CPU thread while other work keeps the cores busy, else torch's default
     out, start, results = pathlib.Path(args.out), time.time(), {}

@@ -75,7 +75,7 @@ class Task:
     III-C) is the wrapped Gaussian at the Frechet mean of the demonstrated actions"""
     weight_velocity: bool = False
     """rmfp-v: the pole weight w on the velocity head's losses too. The paper's Sec. III-B-2 weights the endpoint
-    head only, which we follow but on Push-T, where the weight measured better at every NFE (RESULTS.md)"""
+    head only, which we follow but on Push-T, where the weight measured better at every NFE (`git show ae17340:RESULTS.md`)"""
     expert: str = ""
     """the module that records the default demonstrations when they are missing ('' for none)"""
     holdout: bool = False

@@ -51,7 +51,7 @@ from manifolds import Euclidean, Product, Sphere, pin_sign
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Product(Euclidean(3), Sphere(3), Euclidean(2))
-EPOCHS = 20  # train.py's default budget here, set by the CPU: see RESULTS.md, "Default budgets"
+EPOCHS = 20  # train.py's default budget here, set by the CPU: see "Default budgets" in `git show ae17340:RESULTS.md`
 SUBTASKS = ("microwave", "kettle", "bottom burner", "top burner", "light switch", "slide cabinet", "hinge cabinet")
 SUCCESS_SUBTASKS = 4
 WORKSPACE_CENTRE, WORKSPACE_SCALE = np.array([-0.35, 0.45, 2.2]), 0.25

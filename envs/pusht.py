@@ -63,7 +63,7 @@ from manifolds import Sphere
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Sphere(2)
-EPOCHS = 20  # train.py's default budget here, set by the CPU: see RESULTS.md, "Default budgets"
+EPOCHS = 20  # train.py's default budget here, set by the CPU: see "Default budgets" in `git show ae17340:RESULTS.md`
 WORKSPACE, CENTRE, SCALE = 512, 256.0, 512.0
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 SUCCESS_COVERAGE = 0.95

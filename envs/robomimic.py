@@ -53,7 +53,7 @@ import envs
 from manifolds import Euclidean
 
 To, Tp, Ta = 2, 16, 8
-EPOCHS = 50  # train.py's default; see RESULTS.md, "Default budgets"
+EPOCHS = 50  # train.py's default; see "Default budgets" in `git show ae17340:RESULTS.md`
 CONTROL_HZ = 20
 EVAL_EPISODES, EVAL_SEED, EVAL_BATCH = 50, 100_000, 10  # EVAL_BATCH episodes run in lock step
 ARM_KEYS = ("eef_pos", "eef_quat", "gripper_qpos")

@@ -1,10 +1,16 @@
 """The docs say what the code does: the README's example runs as written, every command in README.md, RESULTS.md
-and docs/*.md that runs one of the project's scripts names one that exists with options its parser accepts, and
-the README's map from equations to code names functions and tests that exist."""
+and docs/*.md that runs one of the project's scripts names one that exists with options its parser accepts, the
+README's map from equations to code and docs/equations.md name functions and tests that exist, the README's layout
+names files that exist, and every relative link of the docs resolves. The docs stay in the repository: README.md
+is at most 10,000 bytes, and no document points outside the repository (the rule: OUTSIDE)."""
+import ast
 import importlib
+import io
+import os
 import pathlib
 import re
 import shlex
+import tokenize
 
 import pytest
 import torch
@@ -132,12 +138,15 @@ def equation_map_rows():
 
 
 def defines(source, name):
-    return re.search(rf"^\s*(def|class) {re.escape(name)}\b", source, re.M) is not None
+    """Whether source defines name: a def, a class, or an assignment at the start of a line (LAMBDA_SEMI = 5.0)."""
+    return re.search(rf"^\s*(def|class) {re.escape(name)}\b|^{re.escape(name)}\s*[:=]", source, re.M) is not None
 
 
 def test_equation_map_names_code_and_tests_that_exist():
     rows = list(equation_map_rows())
     assert len(rows) >= 15, "the README's table from equations to code is missing"
+    section = (ROOT / "README.md").read_text().split("## The equations", 1)[1].split("\n## ", 1)[0]
+    assert "(docs/equations.md)" in section, "the README's equation map does not link docs/equations.md"
     tests = "\n".join(p.read_text() for p in (ROOT / "tests").glob("test_*.py"))
     missing = []
     for equation, _, code, test in rows:
@@ -168,3 +177,77 @@ def test_layout_names_files_that_exist():
             if not path.exists():
                 missing.append(str(path.relative_to(ROOT)))
     assert not missing, f"README's layout names files that do not exist: {', '.join(missing)}"
+
+
+def test_equations_doc_gives_every_equation_with_code_and_tests_that_exist():
+    """docs/equations.md has each numbered equation, (1) to (12), and Algorithm 1; every `file.py`: `name` it gives
+    is defined in that file, and every test_ name it gives is a test."""
+    text = (ROOT / "docs" / "equations.md").read_text()
+    missing = [f"({n})" for n in range(1, 13) if f"**({n})**" not in text]
+    if "**Algorithm 1.**" not in text:
+        missing.append("Algorithm 1")
+    tests = "\n".join(p.read_text() for p in (ROOT / "tests").glob("test_*.py"))
+    for file, names in re.findall(r"`([\w/]+\.py)`: ((?:`[^`]+`(?:,\s+|\s+and\s+)?)+)", text):
+        source = (ROOT / file).read_text()
+        for name in re.findall(r"`([^`]+)`", names):
+            missing += [f"{file} defines no {part}" for part in name.split(".") if not defines(source, part)]
+    missing += [f"no test {name}" for name in re.findall(r"`(test_\w+)`", text) if not defines(tests, name)]
+    assert not missing, "docs/equations.md: " + ", ".join(missing)
+
+
+def repository_files(suffix, skip=()):
+    """The repository's files ending in suffix, outside hidden folders, runs/, data/, build outputs, a shared/
+    folder beside the checkout's files (not the repository's) and the folders named in skip."""
+    for folder, subfolders, files in os.walk(ROOT):
+        subfolders[:] = sorted(d for d in subfolders if not d.startswith(".") and not d.endswith(".egg-info")
+                               and d not in ("runs", "data", "shared", "__pycache__", *skip))
+        yield from (pathlib.Path(folder) / f for f in sorted(files) if f.endswith(suffix))
+
+
+def markdown_files():
+    return repository_files(".md")
+
+
+def test_readme_is_at_most_10_kb():
+    size = len((ROOT / "README.md").read_bytes())
+    assert size <= 10_000, f"README.md is {size} bytes; each fact beyond its purpose has a home in docs/"
+
+
+def test_relative_links_resolve():
+    broken = []
+    for path in markdown_files():
+        for target in re.findall(r"\]\(([^)\s]+)\)", path.read_text()):
+            if re.match(r"[a-z]+:|#", target):  # a web address, or an anchor of the same page
+                continue
+            if not (path.parent / target.split("#")[0]).exists():
+                broken.append(f"{path.relative_to(ROOT)}: {target}")
+    assert not broken, "links to nothing: " + ", ".join(broken)
+
+
+# A pointer outside the repository: ../shared, or a path through a folder named shared (shared/paper/...).
+OUTSIDE = re.compile(r"\.\./shared\b|(?<![\w-])shared/")
+
+
+def prose_of_module(path):
+    """(line, text) of a module's prose: its comments and its bare string statements (the docstrings of the module,
+    its classes and functions, and those under dataclass fields, from which the help texts are generated). A string
+    the code uses as a value (a path the code looks for data at) is not prose."""
+    source = path.read_text()
+    for token in tokenize.generate_tokens(io.StringIO(source).readline):
+        if token.type == tokenize.COMMENT:
+            yield token.start[0], token.string
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) and isinstance(node.value.value, str):
+            yield node.lineno, node.value.value
+
+
+def test_no_document_points_outside_the_repository():
+    """No *.md of the repository, and no comment or docstring of its modules outside tests/, names a path outside
+    it; the one exception is code: a string value such as benchmarks/pusht_table.py's HUMAN_DATA, where a script
+    looks for data beside the repository (tests may do the same)."""
+    found = [f"{path.relative_to(ROOT)}:{number}" for path in markdown_files()
+             for number, line in enumerate(path.read_text().splitlines(), 1) if OUTSIDE.search(line)]
+    for path in repository_files(".py", skip=("tests",)):
+        found += [f"{path.relative_to(ROOT)}:{number}" for number, text in prose_of_module(path) if OUTSIDE.search(text)]
+    assert not found, "pointers outside the repository (name the file and where to download it instead): " + \
+        ", ".join(found)

@@ -27,7 +27,7 @@ middle when the heavy head is on robot0's side, so that it does not carry the ha
 go and backs off, and robot1 folds back towards its base, carries the hammer over the target bin and drops it.
 Measured (`python -m envs.experts.robomimic --task transport --episodes 20 --seed S`): 20 of 20 on seeds 0 to 19,
 which it was tuned on (also since the pose is read without sim.forward); before that change, 19 of 20 on the unseen
-evaluation seeds 100000 to 100019 and 20 of 20 on 100020 to 100039 (see RESULTS.md).
+evaluation seeds 100000 to 100019 and 20 of 20 on 100020 to 100039 (`git show ae17340:RESULTS.md`).
 
 Tool Hang (one arm, 7-D): the arm grasps the frame's grip from above, lifts it, turns it flat about the vertical
 and tips it upright (the hand then points along -y, the hook towards +x), carries the frame's tip over the
@@ -39,7 +39,7 @@ turning the hand by half as much (the tool pivots in the fingers about this very
 bar turns the ring), so that the ring's far edge swings down past the end of the bar and under it, and lets go:
 the tool falls onto the bar and hangs. Measured (`--task toolhang --episodes 20 --seed S`): 17 of 20 on seeds 0
 to 19 since the pose is read without sim.forward; before, 20 of 20 there (tuned on), 18 of 20 on the unseen
-evaluation seeds 100000 to 100019 and 19 of 20 on 100020 to 100039 (see RESULTS.md).
+evaluation seeds 100000 to 100019 and 19 of 20 on 100020 to 100039 (`git show ae17340:RESULTS.md`).
 
 Exports: Arm, yaw_rotation, transport_script, toolhang_script, OPEN, CLOSED, POS_STEP, ROT_STEP.
 """
