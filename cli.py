@@ -6,8 +6,10 @@
         '''passes over the demonstrations'''
 
 `parse(Args, argv)` accepts --epochs N. A field whose type is itself a dataclass contributes its own
-fields as flags of the same level. bool fields become --flag / --no-flag, tuple fields take several values;
-an `X | None` field defaulting to None takes an X, and None means what its docstring says (for example "the
+fields as flags of the same level, their defaults those of the field's default instance (its default, or
+its default_factory(): `arm: ArmConfig = field(default_factory=lambda: ArmConfig(max_velocity=0.5))` makes
+--max-velocity default to 0.5). bool fields become --flag / --no-flag, tuple fields take several values; an
+`X | None` field defaulting to None takes an X, and None means what its docstring says (for example "the
 task's value").
 `run(main)` runs a script's main and turns bad input into one clear line instead of a traceback.
 """
@@ -40,13 +42,18 @@ def _optional(kind):
     return None
 
 
-def _add_fields(parser, cls, suppress=False):
+def _add_fields(parser, cls, suppress=False, defaults=None):
+    """A flag per field of cls, its default the field's, or the attribute of `defaults` (an instance of cls)."""
     docs, hints = field_docs(cls), typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
-        kind, default = hints[f.name], f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        kind = hints[f.name]
+        if defaults is not None:
+            default = getattr(defaults, f.name)
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         kind = _optional(kind) or kind
         if dataclasses.is_dataclass(kind):
-            _add_fields(parser.add_argument_group(f.name), kind, suppress)
+            _add_fields(parser.add_argument_group(f.name), kind, suppress, default)
             continue
         if suppress:  # a flag left out leaves no attribute: given() reads which flags were typed
             default = argparse.SUPPRESS

@@ -27,10 +27,8 @@ SHORT = 0.03  # rad j6's command is short of its limit when the fault starts
 
 @dataclasses.dataclass
 class Args:
-    rate_hz: float = 250.0
-    """the driver's loop rate"""
-    reply_timeout: float = 0.025
-    """the driver's reply deadline (s)"""
+    arm: ArmConfig = dataclasses.field(default_factory=ArmConfig)
+    """the driver's settings (robot/config.py), a flag per field: --rate-hz, --reply-timeout, ..."""
 
 
 class Raising:
@@ -186,9 +184,9 @@ def start_up_rows(config):
 
 def main(argv=None):
     args = cli.parse(Args, argv, description=__doc__)
-    config = ArmConfig(rate_hz=args.rate_hz, reply_timeout=args.reply_timeout)
+    config = args.arm
     max_step = 1000 * config.max_velocity / config.rate_hz
-    print(f"lock-step, {args.rate_hz:.0f} Hz, deadline {1000 * args.reply_timeout:.0f} ms, damping "
+    print(f"lock-step, {config.rate_hz:.0f} Hz, deadline {1000 * config.reply_timeout:.0f} ms, damping "
           f"{config.damping_seconds} s, one step = {max_step:.1f} mrad; times in ms after the fault starts")
     print("| fault | detected | first damping frame | disable | unsafe frames | damping before disable | "
           "largest step (mrad) | past target (mrad) | past limit (mrad) | halted because |")

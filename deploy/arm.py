@@ -59,14 +59,6 @@ class Args:
     """stop after this many steps (0: until Ctrl-C)"""
     dry_run: bool = False
     """hold the arm where it is and print the targets instead of sending them"""
-    max_velocity: float = 0.5
-    """fastest the commanded joint positions move (rad/s)"""
-    reply_timeout: float = 0.025
-    """the driver's deadline for motor replies (s); the motors' own timeout may be up to max(0.4 s, this)"""
-    rate_hz: float = 250.0
-    """rate of the driver's command loop"""
-    supply_voltage: int = 24
-    """the motors' supply voltage (V): 24 or 48, as the arm is wired; enable() checks the motors agree"""
     gravity_model: str = ""
     """MuJoCo XML of the arm for the gravity feed-forward (needs mujoco); empty: none"""
     front: str = "orbbec"
@@ -84,10 +76,13 @@ class Args:
     threads: int = 0
     """torch CPU threads (0: torch's default)"""
     sim: bool = False
-    """simulated motors on python-can's virtual bus and fake cameras (their command timeout is 0.4 s, or
+    """simulated motors on python-can's virtual bus and fake cameras (their command timeout is --motor-timeout, or
     --reply-timeout if longer)"""
     sim_log: str = ""
     """with --sim: write every frame the simulated motors received to this JSON file at the end"""
+    arm: ArmConfig = dataclasses.field(default_factory=lambda: ArmConfig(max_velocity=0.5))
+    """the driver's settings (robot/config.py's ArmConfig), a flag per field: --rate-hz, --reply-timeout, ...; a
+    policy's targets are walked to at 0.5 rad/s unless --max-velocity says otherwise"""
 
 
 def policy_source(args):
@@ -117,17 +112,16 @@ def image_sizes(args, cameras):
     return {name: tuple(size) for name, size in cameras.items()}
 
 
-def open_setup(args, cameras_needed):
-    """(arm, cameras, simulator or None); the arm not yet enabled."""
-    config = ArmConfig(max_velocity=args.max_velocity, reply_timeout=args.reply_timeout, rate_hz=args.rate_hz,
-                       supply_voltage=args.supply_voltage, motor_timeout=max(0.4, args.reply_timeout))
+def open_setup(args, cameras_needed, world=None):
+    """(arm, cameras, simulator or None); the arm not yet enabled, the cameras not started; with --sim and a
+    robot.lockstep.World, the simulated arm and cameras in lock step on its clock (no thread)."""
+    # the motors' own timeout may be as long as the driver's deadline
+    config = dataclasses.replace(args.arm, motor_timeout=max(args.arm.motor_timeout, args.arm.reply_timeout))
     gravity = MujocoGravity(args.gravity_model) if args.gravity_model else None
     if args.sim:
-        from robot.sim import SimArm, sim_cameras
-        sim = SimArm("yam-deploy", command_timeout=config.motor_timeout,
-                     supply_voltage=args.supply_voltage).start()
-        return YAM(bus=sim.host_bus(), config=config, gravity=gravity, close_bus=True), \
-            (sim_cameras(sim) if cameras_needed else {}), sim
+        from robot.sim import sim_cameras, simulated_arm
+        arm, sim = simulated_arm("yam-deploy", config, gravity, world)
+        return arm, (sim_cameras(sim) if cameras_needed else {}), sim
     from robot.cameras import open_camera
     cameras = {}
     if cameras_needed:
@@ -137,8 +131,12 @@ def open_setup(args, cameras_needed):
     return YAM(args.can, config=config, gravity=gravity), cameras, None
 
 
-def main(argv=None):
+def main(argv=None, world=None):
+    """Run the policy as the arguments say; `world`, a robot.lockstep.World, runs --sim in lock step on its clock
+    (the loop's sleeps run the simulation)."""
     args = cli.parse(Args, argv, description=__doc__)
+    if world is not None and not args.sim:
+        raise ValueError("a lock-step world runs the simulated arm only: give --sim")
     if args.threads:
         torch.set_num_threads(args.threads)
     policy, description = policy_source(args)
@@ -159,17 +157,22 @@ def main(argv=None):
     if args.server:
         ahead = AsyncChunks(policy, action_horizon, args.lead)
 
-    arm, cameras, sim = open_setup(args, with_cameras)
+    arm, cameras, sim = open_setup(args, with_cameras, world)
+    clock, sleep = (time.monotonic, time.sleep) if world is None else (world.monotonic, world.sleep)
     unknown = set(sizes) - set(cameras)
     if unknown:
         raise ValueError(f"the policy sees cameras {sorted(sizes)}, the arm has {sorted(cameras)}")
     history = collections.deque(maxlen=obs_horizon)
     sent, refused, chunk, step = 0, None, None, 0
     try:
-        for camera in cameras.values():
-            camera.start()
-        arm.enable()
-        period, wake, start = 1.0 / args.hz, time.monotonic(), time.monotonic()
+        if world is None:
+            for camera in cameras.values():
+                camera.start()
+            arm.enable()
+        else:
+            world.watch(cameras)
+            world.enable(arm)
+        period, wake, start = 1.0 / args.hz, clock(), clock()
         while not args.steps or step < args.steps:
             frame = {"state": arm.state().proprioception()}
             for name, camera in cameras.items():
@@ -199,9 +202,9 @@ def main(argv=None):
                 sent += 1
             step += 1
             wake += period
-            time.sleep(max(0.0, wake - time.monotonic()))
+            sleep(max(0.0, wake - clock()))
         waited = f"; the arm waited for {ahead.waits} of {ahead.switches} chunks" if ahead is not None else ""
-        print(f"{step} steps in {time.monotonic() - start:.1f} s, {sent} targets sent{waited}")
+        print(f"{step} steps in {clock() - start:.1f} s, {sent} targets sent{waited}")
     except KeyboardInterrupt:
         print(f"stopped by Ctrl-C after {step} steps; damping, then disabling", file=sys.stderr)
     except UnsafeCommand:
@@ -213,6 +216,8 @@ def main(argv=None):
         print(f"no chunk at step {step}: {error}; damping, then disabling", file=sys.stderr)
         raise ValueError(f"the policy server gave no chunk at step {step}: {error}") from None
     finally:
+        if world is not None:
+            world.halt()  # the damping, then the disable frames, as the loop thread sends them on close()
         arm.close()
         if args.server:
             policy.close()

@@ -8,7 +8,8 @@ recording. Running a trained policy on it is deploy/'s (deploy/arm.py).
     startup.py  the checks of the motors' registers before enabling
     gravity.py  the gravity feed-forward from a MuJoCo model of the arm (optional: pip install mujoco)
     sim.py      simulated motors on python-can's virtual bus, with joint dynamics, registers and fault injection
-    lockstep.py the driver and the simulated motors on one simulated clock, and a checker of every frame sent
+    lockstep.py the driver and the simulated motors on one simulated clock (ticked by a test, by the driver's own
+                loop thread, or by the sleeps of record's and deploy's --sim), and a checker of every frame sent
     cameras.py  RealSense D405, Orbbec Femto Mega, UVC (OpenCV) and fake cameras, each on a capture thread
     record.py   demonstrations from a leader arm or hand guiding, one atomic file per episode
 

@@ -6,6 +6,9 @@ RealSense D405 (640 x 480 at 30 Hz), each read by its own capture thread that ke
     camera.latest(after=stamp)                    # waits for a frame captured after that one
     camera.stop()
 
+A camera stamps its frames with `clock` (time.monotonic); a lock-step simulation (robot/lockstep.py's World) gives
+FakeCameras its simulated clock and keeps their frames itself, starting no thread.
+
 The SDKs are optional imports: pyrealsense2 (pip install pyrealsense2), pyorbbecsdk (Orbbec's wheel for your
 platform), OpenCV (pip install opencv-python) for any UVC camera; a missing one fails with a message saying
 what to install. FakeCamera draws frames from a function, for the simulated arm and the tests. The capture
@@ -29,11 +32,13 @@ def resize(image, size):
 
 
 class Camera:
-    """A capture thread around grab() -> (H, W, 3) uint8 RGB or None; subclasses open() and close() a device."""
+    """A capture thread around grab() -> (H, W, 3) uint8 RGB or None; subclasses open() and close() a device.
+    `clock` stamps the frames and ages them (latest's max_age)."""
 
     name = "camera"
 
-    def __init__(self):
+    def __init__(self, clock=time.monotonic):
+        self.clock = clock
         self._lock = threading.Condition()  # notified on every new frame
         self._stop = threading.Event()
         self._frame = None  # (stamp, image)
@@ -67,10 +72,13 @@ class Camera:
 
     def capture(self):
         """Grab one frame and keep it as the newest, stamped now: what the capture thread does in a loop."""
-        image = self.grab()
+        self.keep(self.grab())
+
+    def keep(self, image):
+        """Keep an image (or nothing, for None) as the newest frame, stamped now by the camera's clock."""
         if image is not None:
             with self._lock:
-                self._frame = (time.monotonic(), np.ascontiguousarray(image, dtype=np.uint8))
+                self._frame = (self.clock(), np.ascontiguousarray(image, dtype=np.uint8))
                 self.frames += 1
                 self._lock.notify_all()
 
@@ -88,9 +96,9 @@ class Camera:
         if frame is None or frame[0] <= after:
             raise RuntimeError(f"camera {self.name} gave no {'new ' if frame else ''}frame within {wait} s")
         stamp, image = frame
-        if max_age is not None and time.monotonic() - stamp > max_age:
-            raise RuntimeError(f"camera {self.name}: newest frame is {time.monotonic() - stamp:.3f} s old "
-                               f"(limit {max_age} s)")
+        age = self.clock() - stamp
+        if max_age is not None and age > max_age:
+            raise RuntimeError(f"camera {self.name}: newest frame is {age:.3f} s old (limit {max_age} s)")
         return stamp, resize(image, size) if size is not None else image
 
     def stop(self):
@@ -200,10 +208,10 @@ class UVC(Camera):
 
 
 class FakeCamera(Camera):
-    """Frames from render() -> (H, W, 3) uint8 at `fps`, for the simulated arm and the tests."""
+    """Frames from render() -> (H, W, 3) uint8 at `fps`, for the simulated arm and the tests, stamped by `clock`."""
 
-    def __init__(self, render, fps=30.0, name="fake"):
-        super().__init__()
+    def __init__(self, render, fps=30.0, name="fake", clock=time.monotonic):
+        super().__init__(clock)
         self.render, self.period, self.name = render, 1.0 / fps, name
 
     def grab(self):

@@ -1,6 +1,7 @@
 """The YAM arm's fixed facts and settings, for its driver (robot/yam.py, which exports them too): joint names,
-motor IDs and types, joint limits, ArmConfig (a docstring per field, the command line's flags in robot.record
-and deploy.arm take theirs from it), ArmState, and the driver's exceptions.
+motor IDs and types, joint limits, ArmConfig (a docstring per field: robot.record's and deploy.arm's command
+lines nest it, a flag per field: --rate-hz, --reply-timeout, --max-velocity, ...), ArmState, and the driver's
+exceptions.
 
 Exports: NAMES, MOTOR_IDS, MOTOR_TYPES, JOINT_LIMITS, ArmConfig, ArmState, UnsafeCommand, ArmHalted, EnableRefused.
 """
@@ -49,9 +50,11 @@ class ArmConfig:
     gripper_torque_limit: float = 1.0
     """most torque the gripper squeezes (or pushes a clog) with (Nm): its command leads it by at most this / kp"""
     supply_voltage: int = 24
-    """the motors' supply voltage (V), 24 or 48: it sets the ranges the frames are mapped over (robot/damiao.py)"""
+    """the motors' supply voltage (V), 24 or 48, as the arm is wired: it sets the ranges the frames are mapped over
+    (robot/damiao.py), and enable() checks the motors agree"""
     motor_timeout: float = 0.4
-    """longest communication timeout (TIMEOUT register, s) enable() accepts; a motor with none is refused"""
+    """longest communication timeout (TIMEOUT register, s) enable() accepts; a motor with none is refused
+    (robot.record and deploy.arm raise it to --reply-timeout where that is longer)"""
     enable_timeout: float = 0.5
     """how long enable() waits for every motor's answer (s)"""
 

@@ -69,15 +69,9 @@ class Args:
     """OpenCV index of the wrist camera when it is uvc"""
     image_size: tuple[int, ...] = (96, 96)
     """height and width the frames are stored at (the policy's input)"""
-    reply_timeout: float = 0.025
-    """the driver's deadline for motor replies (s); the motors' own timeout may be up to max(0.4 s, this)"""
-    rate_hz: float = 250.0
-    """rate of the driver's command loop"""
-    supply_voltage: int = 24
-    """the motors' supply voltage (V): 24 or 48, as the arm is wired; enable() checks the motors agree"""
     sim: bool = False
     """use simulated motors on python-can's virtual bus, a scripted hand and fake cameras (their command timeout
-    is 0.4 s, or --reply-timeout if longer)"""
+    is --motor-timeout, or --reply-timeout if longer)"""
     wait: bool = True
     """wait for Enter before each episode (always off with --sim)"""
     format: str = "rmfp"
@@ -85,6 +79,8 @@ class Args:
     train.py --task lerobot)"""
     task: str = "demonstration"
     """--format lerobot: the task string stored with every episode (LeRobot's meta/tasks.parquet)"""
+    arm: ArmConfig = dataclasses.field(default_factory=ArmConfig)
+    """the driver's settings (robot/config.py's ArmConfig), a flag per field: --rate-hz, --reply-timeout, ..."""
 
 
 def write_meta(folder, meta):
@@ -138,7 +134,7 @@ def save_lerobot_episode(writer, steps, task):
 
 
 def observe(arm, cameras, size, start, previous=None):
-    """One step of observation begun at `start` (time.monotonic): proprioception and, of each camera, the newest
+    """One step of observation begun at `start` (the recording's clock): proprioception and, of each camera, the newest
     frame captured after the one `previous` step recorded (waiting for it), so that no frame is recorded twice."""
     state = arm.state()
     step = {"state": state.proprioception(), "velocity": state.velocities.copy(), "torque": state.torques.copy(),
@@ -150,10 +146,11 @@ def observe(arm, cameras, size, start, previous=None):
     return step
 
 
-def record_episode(arm, leader, cameras, args, bar=None):
-    """One episode of args.seconds at args.hz; returns its steps (dicts of arrays)."""
+def record_episode(arm, leader, cameras, args, bar=None, clock=time.monotonic, sleep=time.sleep):
+    """One episode of args.seconds at args.hz, timed by `clock` and `sleep` (a robot.lockstep.World's: its sleep
+    runs the simulation); returns its steps (dicts of arrays)."""
     size, period, steps = tuple(args.image_size), 1.0 / args.hz, []
-    start = time.monotonic()
+    start = clock()
     for _ in range(int(round(args.seconds * args.hz))):
         step = observe(arm, cameras, size, start, steps[-1] if steps else None)
         if leader is not None:
@@ -165,33 +162,30 @@ def record_episode(arm, leader, cameras, args, bar=None):
         if bar is not None:
             bar.update()
         wake = start + period  # a step that ran late delays the next rather than crowding it: steps stay a period apart
-        while (start := time.monotonic()) < wake:
-            time.sleep(wake - start)
+        while (start := clock()) < wake:
+            sleep(wake - start)
     if leader is None:  # hand guiding: the action at a step is where the arm is at the next one
         for now, following in zip(steps, steps[1:] + steps[-1:]):
             now["action"] = following["state"].copy()
     return steps
 
 
-def open_setup(args):
-    """(follower, leader or None, cameras, simulators) for the arguments, the arms enabled."""
-    config = ArmConfig(reply_timeout=args.reply_timeout, rate_hz=args.rate_hz, supply_voltage=args.supply_voltage,
-                       motor_timeout=max(0.4, args.reply_timeout))
+def open_setup(args, world=None):
+    """(follower, leader or None, cameras, simulators) for the arguments, the arms enabled; with --sim and a
+    robot.lockstep.World, the simulated arms and cameras in lock step on its clock (no thread)."""
+    # the motors' own timeout may be as long as the driver's deadline
+    config = dataclasses.replace(args.arm, motor_timeout=max(args.arm.motor_timeout, args.arm.reply_timeout))
     gravity = MujocoGravity(args.gravity_model) if args.gravity_model else None
     sims = []
     if args.sim:
-        from robot.sim import SimArm, sim_cameras
-        follower_sim = SimArm("yam-record-follower", command_timeout=config.motor_timeout,
-                              supply_voltage=args.supply_voltage).start()
+        from robot.sim import sim_cameras, simulated_arm
+        arm, follower_sim = simulated_arm("yam-record-follower", config, gravity, world)
         sims.append(follower_sim)
-        arm = YAM(bus=follower_sim.host_bus(), config=config, gravity=gravity, close_bus=True)
         cameras = sim_cameras(follower_sim)
         leader = None
         if args.source == "leader":
-            leader_sim = SimArm("yam-record-leader", command_timeout=config.motor_timeout,
-                                supply_voltage=args.supply_voltage).start()
+            leader, leader_sim = simulated_arm("yam-record-leader", config, gravity, world)
             sims.append(leader_sim)
-            leader = YAM(bus=leader_sim.host_bus(), config=config, gravity=gravity, close_bus=True)
     else:
         from robot.cameras import open_camera
         arm = YAM(args.can, config=config, gravity=gravity)
@@ -199,19 +193,26 @@ def open_setup(args):
         options = {"uvc": lambda i: {"index": i}}
         cameras = {"front": open_camera(args.front, **options.get(args.front, lambda i: {})(args.front_index)),
                    "wrist": open_camera(args.wrist, **options.get(args.wrist, lambda i: {})(args.wrist_index))}
-    for camera in cameras.values():
-        camera.start()
-    arm.enable()
+    if world is None:
+        for camera in cameras.values():
+            camera.start()
+    else:
+        world.watch(cameras)
+    enable = YAM.enable if world is None else world.enable
+    enable(arm)
     if leader is not None:
-        leader.enable()
+        enable(leader)
         leader.passive()
     else:
         arm.passive()
     return arm, leader, cameras, sims
 
 
-def main(argv=None):
+def main(argv=None, world=None):
+    """Record as the arguments say; `world`, a robot.lockstep.World, runs --sim in lock step on its clock."""
     args = cli.parse(Args, argv, description=__doc__)
+    if world is not None and not args.sim:
+        raise ValueError("a lock-step world runs the simulated arm only: give --sim")
     if args.source not in ("leader", "hand"):
         raise ValueError(f"--source must be leader or hand, got {args.source!r}")
     if len(args.image_size) != 2 or min(args.image_size) < 1:
@@ -223,7 +224,8 @@ def main(argv=None):
         write_meta(args.out, {"format": FORMAT, "hz": args.hz, "image_size": list(args.image_size),
                               "cameras": list(CAMERAS), "state": list(NAMES), "action": list(NAMES),
                               "source": args.source})
-    arm, leader, cameras, sims = open_setup(args)
+    arm, leader, cameras, sims = open_setup(args, world)
+    clock, sleep = (time.monotonic, time.sleep) if world is None else (world.monotonic, world.sleep)
     saved, index = [], 0
     try:
         for _ in range(args.episodes):
@@ -235,7 +237,7 @@ def main(argv=None):
                 input(f"episode {index}: press Enter to start recording {args.seconds:.0f} s ")
             with tqdm(total=int(round(args.seconds * args.hz)), desc=f"episode {index}", unit="step",
                       disable=not sys.stderr.isatty()) as bar:
-                steps = record_episode(arm, leader, cameras, args, bar)
+                steps = record_episode(arm, leader, cameras, args, bar, clock, sleep)
             saved.append(save_episode(args.out, index, steps) if writer is None else
                          save_lerobot_episode(writer, steps, args.task))
     except KeyboardInterrupt:
@@ -244,6 +246,8 @@ def main(argv=None):
         raise ValueError(f"the arm halted during episode {index}: {error}; the {len(saved)} episodes before it "
                          "are saved") from None
     finally:
+        if world is not None:
+            world.halt()  # the damping, then the disable frames, as a loop thread sends them on close()
         for device in [arm, leader, *cameras.values(), *sims]:
             if device is None:
                 continue

@@ -35,7 +35,7 @@ Faults (`inject(kind, motor, ...)`), each from its onset until `clear()`:
 Each frame a motor receives is kept with the position its last reply reported (`measured`, what a driver
 could know then), for the frame checker of robot/lockstep.py.
 
-Exports: SimArm, FAULTS, scripted_hand, sim_cameras.
+Exports: SimArm, FAULTS, simulated_arm, scripted_hand, sim_cameras.
 """
 import threading
 import time
@@ -44,7 +44,7 @@ import numpy as np
 
 from robot import damiao
 from robot.startup import TIMEOUT_UNIT
-from robot.yam import JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES
+from robot.yam import JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES, YAM
 
 FAULTS = ("drop", "late", "truncate", "corrupt", "jump", "error", "silent", "extended", "blocked", "bus_cut")
 INERTIA = np.array([0.05, 0.05, 0.03, 0.01, 0.005, 0.005, 0.005])  # kg m^2 seen by each motor
@@ -298,6 +298,16 @@ class SimArm:
             self._bus.send(message)
 
 
+def simulated_arm(channel, config, gravity=None, world=None):
+    """(YAM, SimArm) of a program's --sim, the arm not yet enabled: the motors on their own thread, their command
+    timeout config.motor_timeout; with a robot.lockstep.World both in lock step on its clock instead, no thread
+    (world.enable(arm) enables it, world.sleep runs it)."""
+    if world is not None:
+        return world.arm(config, gravity)
+    sim = SimArm(channel, command_timeout=config.motor_timeout, supply_voltage=config.supply_voltage).start()
+    return YAM(bus=sim.host_bus(), config=config, gravity=gravity, close_bus=True), sim
+
+
 def scripted_hand(seed, limits=JOINT_LIMITS):
     """A smooth demonstration for the scripted hand: hand(t) -> (7,), each joint a slow sum of two sines inside
     the middle half of its range, the gripper closing and opening (0.2 to 1.0 rad); different for every seed."""
@@ -315,7 +325,8 @@ def scripted_hand(seed, limits=JOINT_LIMITS):
 
 def sim_cameras(sim, fps=30.0):
     """Fake front and wrist cameras that see the simulated arm: the front one a dot at (j1, j2) on a gradient,
-    the wrist one a colour set by j5 and the gripper; 120 x 160 frames, as {"front": ..., "wrist": ...}."""
+    the wrist one a colour set by j5 and the gripper; 120 x 160 frames, as {"front": ..., "wrist": ...}, stamped by
+    the simulator's clock."""
     from robot.cameras import FakeCamera
     rows, cols = np.mgrid[0:120, 0:160]
 
@@ -330,4 +341,4 @@ def sim_cameras(sim, fps=30.0):
         q = sim.position
         colour = np.array([128 + 100 * np.tanh(q[4]), 40 + 200 * np.clip(q[6] / 2, 0, 1), 128], np.uint8)
         return np.broadcast_to(colour, (120, 160, 3)).copy()
-    return {"front": FakeCamera(front, fps, "front"), "wrist": FakeCamera(wrist, fps, "wrist")}
+    return {"front": FakeCamera(front, fps, "front", sim.clock), "wrist": FakeCamera(wrist, fps, "wrist", sim.clock)}

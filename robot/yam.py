@@ -21,29 +21,7 @@ equilibrium inside the limits, speed, gains, torque); one that fails is not sent
 frames (kp = 0, kd = damping_kd, the gravity feed-forward) for damping_seconds, then disable frames, and every
 later call raises ArmHalted. Reply ages come from the bus's timestamps (`bus_clock`).
 
-The promises, each with its test in tests/test_robot.py; the bounds as `python -m benchmarks.yam_faults` measures
-them (lock-step, 250 Hz, 25 ms deadline): first damping frame after the fault starts, largest step of any position
-frame (in steps of max_velocity / rate_hz, 6 mrad, plus a quantisation level), joint excursion past its target.
-"damping" is a damping frame to every motor in every tick for damping_seconds, then the disable frames.
-
-| fault | detected by | what is sent | 1st damping | step | past target |
-|---|---|---|---|---|---|
-| reply missing or late, motor silent, extended ID | newest reply > reply_timeout old | damping | 28 ms | 1 | 0 |
-| bus cut | the same | damping (none arrives) | motors: 400 ms | 1 | 0 |
-| reply cut short or naming another motor | length, motor ID | damping | 8 ms | 1 | 0 |
-| position jump > max_velocity dt + 0.05 rad | plausibility of the reply | damping | 8 ms | 1 | 0 |
-| error code, motor disabled | the reply's code | damping | 8 ms | 1 | 0 (*) |
-| send error (ENOBUFS), model raises, frame refused | an exception in the tick | damping, same tick | 0 ms | 1 | 0 |
-| the loop stalls (100-350 ms) | replies stamped before the stall | damping, first tick after | stall + 4 ms | 1 | 0 |
-| host dies mid-walk | the motors' TIMEOUT (checked) | nothing: the motors damp | motors: 400 ms | 1 | 0 |
-| joint beyond limit + margin at enable, hold | the measured position | nothing: refused | - | - | - |
-| joint beyond a limit within the margin | - | a walk in from where it is | - | 1 | 0 |
-| TIMEOUT 0 or long, CTRL_MODE, PMAX/VMAX/TMAX | register reads in enable() | nothing: EnableRefused | - | - | - |
-| motors latched 0xD (a bus cut) | enable()'s status query | clear-error, then enable | - | 1 | 0 |
-| gripper blocked or clogged | its lead over the measured position | a command that waits | - | 1 | squeeze 1 Nm |
-
-(*) a motor that faults stops driving and coasts; the simulator's j6, walking at 1.5 rad/s, coasts 0.1 rad past
-its limit onto the hard stop. No frame reaches its output.
+The faults it answers, fault by fault (detection, what is sent, measured bounds, tests): docs/robot.md's table.
 
 Exports: JOINT_LIMITS, MOTOR_IDS, MOTOR_TYPES, NAMES, ArmConfig, ArmState, UnsafeCommand, ArmHalted,
 EnableRefused, YAM. The gravity feed-forward from a MuJoCo model is robot/gravity.py's MujocoGravity.
@@ -65,10 +43,11 @@ LABELS = [f"{name} ({motor_id:#04x})" for name, motor_id in zip(NAMES, MOTOR_IDS
 class YAM:
     """The arm on a python-can bus: SocketCAN `channel` (can0), or an existing `bus` (shut down by close() only
     if close_bus); `gravity` q (6,) -> tau (6,), e.g. a MujocoGravity; `bus_clock` the clock of the bus's
-    timestamps (default: time.time for the SocketCAN bus opened here, else `clock`); see the module docstring."""
+    timestamps (default: time.time for the SocketCAN bus opened here, else `clock`); `clock` and `sleep` are the
+    loop thread's time (robot/lockstep.py's Threaded runs it on a simulated clock); see the module docstring."""
 
     def __init__(self, channel="can0", bus=None, config=None, gravity=None, clock=time.monotonic, close_bus=False,
-                 bus_clock=None):
+                 bus_clock=None, sleep=time.sleep):
         self.config = config or ArmConfig()
         c = self.config
         if len(c.kp) != 7 or len(c.kd) != 7 or len(c.damping_kd) != 7 or len(c.passive_kd) != 7:
@@ -86,6 +65,7 @@ class YAM:
         else:
             self._owns_bus = close_bus
         self._bus, self.gravity, self.clock, self.bus_clock = bus, gravity, clock, bus_clock or clock
+        self._sleep = sleep
         lo, hi = sorted((c.gripper_closed, c.gripper_open))
         self.limits = np.concatenate([JOINT_LIMITS, [[lo, hi]]])  # (7, 2) motor positions
         self.margin = np.array([c.limit_margin] * 6 + [c.limit_margin * (hi - lo)])  # (7,) motor positions
@@ -210,7 +190,7 @@ class YAM:
             wake += period
             delay = wake - self.clock()
             if delay > 0:
-                time.sleep(delay)
+                self._sleep(delay)
             else:
                 wake = self.clock()  # overran: start the schedule again rather than burst
 

@@ -278,11 +278,16 @@ def test_a_lerobot_dataset_trains_and_evaluates_open_loop(v3, tmp_path):
     assert np.isfinite(scores["euclidean_error"]) and 0 <= scores["sphere_error"] <= np.pi / 2
 
 
-def test_the_yam_records_to_lerobot_and_trains_on_it(tmp_path):
+def test_the_yam_records_to_lerobot_and_trains_on_it(tmp_path, capsys):
+    pytest.importorskip("can", reason="robot/ needs python-can: pip install -e '.[robot]'")
+    from robot import record
+    from robot.lockstep import World
     data = tmp_path / "yam"
-    out = run("-m", "robot.record", "--sim", "--out", str(data), "--episodes", "2", "--seconds", "2.5", "--image-size",
-              "16", "16", "--rate-hz", "100", "--reply-timeout", "1.0", "--format", "lerobot", "--task", "wave").stdout
-    assert "2 episodes saved" in out
+    # --sim with the arms, motors and cameras in lock step on one simulated clock (robot/lockstep.py's World): the
+    # same recording however busy this machine is
+    record.main(["--sim", "--out", str(data), "--episodes", "2", "--seconds", "2.5", "--image-size", "16", "16",
+                 "--format", "lerobot", "--task", "wave"], world=World())
+    assert "2 episodes saved" in capsys.readouterr().out
     info, episodes = lerobot_format.load_episodes(data)
     assert info["fps"] == 10 and info["robot_type"] == "i2rt_yam" and [len(e["state"]) for e in episodes] == [25, 25]
     assert info["features"]["action"]["names"] == ["j1", "j2", "j3", "j4", "j5", "j6", "gripper"]

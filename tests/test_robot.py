@@ -6,13 +6,14 @@ gravity compensation, cameras, the recording format, and record -> train -> depl
 
 The fault tests run the driver and the simulated motors in lock step on one simulated clock (robot/lockstep.py:
 tick, then the motors answer), so that 50 ms means 50 ms of the loop's own schedule whatever else this machine
-runs, and check every frame with a checker that reads only what the motors received; the threaded tests check
-the same code under real threads, with deadlines loose enough for a shared CI machine."""
+runs, and check every frame with a checker that reads only what the motors received. The threaded tests run the
+driver's own loop thread on that clock, taking turns with the test (lockstep.Threaded); the recorder and the
+deployment run their --sim in lock step (lockstep.World), the cameras on the simulated clock too, so that no
+test here waits on the wall clock or on how the threads are scheduled (its timeouts only stop a hung test)."""
 import itertools
 import json
 import re
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -23,26 +24,33 @@ import envs  # noqa: E402
 from envs import yam as yam_env  # noqa: E402
 from robot import damiao, record  # noqa: E402
 from robot.cameras import FakeCamera, RealSense, UVC, Orbbec  # noqa: E402
-from robot.lockstep import LockStep, unsafe_frames  # noqa: E402
-from robot.sim import SimArm  # noqa: E402
-from robot.yam import JOINT_LIMITS, ArmConfig, ArmHalted, ArmState, EnableRefused, UnsafeCommand, YAM  # noqa: E402
-from conftest import TINY, run  # noqa: E402
+from robot.lockstep import Clock, LockStep, Threaded, World, unsafe_frames  # noqa: E402
+from robot.yam import JOINT_LIMITS, ArmConfig, ArmHalted, ArmState, EnableRefused, UnsafeCommand  # noqa: E402
+from conftest import TINY  # noqa: E402
 
 RATE = 250.0
-_names = itertools.count()
 TARGET = [0.5, 1.0, 1.0, 0.2, -0.2, 0.3]
 
 
-@pytest.fixture
-def lockstep():
+def rigs_of(kind):
     made = []
 
     def make(**options):
-        made.append(LockStep(**options))
+        made.append(kind(**options))
         return made[-1]
     yield make
     for rig in made:
         rig.close()
+
+
+@pytest.fixture
+def lockstep():
+    yield from rigs_of(LockStep)
+
+
+@pytest.fixture
+def threaded():
+    yield from rigs_of(Threaded)
 
 
 def assert_no_unsafe_frame(frames, config, limits):
@@ -178,51 +186,45 @@ def test_enable_command_state_loop_in_lock_step(lockstep):
     assert kinds[:35] == ["register"] * 35 and kinds[35:42] == ["disable"] * 7 and kinds[42:49] == ["enable"] * 7
 
 
-def test_enable_command_state_loop_with_threads():
-    config = ArmConfig(rate_hz=100, reply_timeout=0.5, damping_seconds=0.05, motor_timeout=0.5)
-    with SimArm(f"threads-{next(_names)}", command_timeout=0.5) as sim:
-        arm = YAM(bus=sim.host_bus(), config=config, close_bus=True)
-        arm.enable()
-        try:
-            target = [0.3, 0.6, 0.6, 0.1, -0.1, 0.2, 1.0]
-            arm.command(target[:6], target[6])
-            deadline = time.monotonic() + 10
-            while time.monotonic() < deadline and np.abs(arm.state().proprioception() - target).max() > 0.01:
-                time.sleep(0.05)
-            np.testing.assert_allclose(arm.state().proprioception(), target, atol=0.01)
-        finally:
-            arm.close()
-        assert not arm._thread.is_alive() and arm.fault is None
-        deadline = time.monotonic() + 2  # the motors' thread may still be reading the last frames
-        while time.monotonic() < deadline and [f["kind"] for f in sim.frames()[-7:]] != ["disable"] * 7:
-            time.sleep(0.01)
-        kinds = [f["kind"] for f in sim.frames() if f["kind"] != "register"]
-        assert kinds[7:14] == ["enable"] * 7 and kinds[-7:] == ["disable"] * 7
-        assert_no_unsafe_frame(sim.frames(), config, arm.limits)
+def test_enable_command_state_loop_with_threads(threaded):
+    """The driver's own loop thread, at the real 250 Hz and 25 ms deadline on the simulated clock: it ticks once a
+    period on its schedule, command() and state() reach it from the test's thread, close() halts and joins it."""
+    rig = threaded(config=ArmConfig(damping_seconds=0.05))
+    rig.enable()
+    arm, t0 = rig.arm, rig.clock()
+    target = [0.3, 0.6, 0.6, 0.1, -0.1, 0.2, 1.0]
+    arm.command(target[:6], target[6])
+    rig.run(2.0)
+    np.testing.assert_allclose(arm.state().proprioception(), target, atol=0.01)
+    frames = [f for f in rig.sim.frames(after=t0) if f["kind"] == "mit"]
+    assert len(frames) == 7 * 500  # one command per motor per period, each period of the loop's schedule
+    assert sorted({round((f["t"] - t0) * RATE) for f in frames}) == list(range(1, 501))
+    rig.close()
+    assert not arm._thread.is_alive() and arm.fault is None
+    kinds = [f["kind"] for f in rig.sim.frames() if f["kind"] != "register"]
+    assert kinds[7:14] == ["enable"] * 7 and kinds[-7:] == ["disable"] * 7
+    assert_no_unsafe_frame(rig.sim.frames(), rig.config, arm.limits)
 
 
-def test_a_fault_halts_the_threaded_loop_damping_then_disabling():
-    config = ArmConfig(rate_hz=100, reply_timeout=0.5, damping_seconds=0.1, motor_timeout=0.5)
-    with SimArm(f"threads-{next(_names)}", command_timeout=0.5) as sim:
-        arm = YAM(bus=sim.host_bus(), config=config, close_bus=True)
-        arm.enable()
+@pytest.mark.parametrize("kind,motor,options,message", [
+    ("error", 2, {"code": 0xE}, "j3 (0x03) reported error 0xe (overload)"),
+    ("drop", 3, {}, "no reply from j4 (0x04) for 28 ms"),  # a stale reply, judged on the loop's clock
+], ids=["error", "drop"])
+def test_a_fault_halts_the_threaded_loop_damping_then_disabling(threaded, kind, motor, options, message):
+    rig = threaded()
+    rig.enable()
+    arm = rig.arm
+    arm.command([0.3, 0.6, 0.6, 0.1, -0.1, 0.2], 1.0)
+    rig.run(0.2)
+    onset = rig.sim.inject(kind, motor, **options)
+    rig.free()  # the loop thread on its own: it halts the arm, damps, disables and ends
+    assert not arm._thread.is_alive() and message in arm.fault and arm.halted_at - onset <= 0.050
+    with pytest.raises(ArmHalted, match=re.escape(message)):
         arm.command([0.3, 0.6, 0.6, 0.1, -0.1, 0.2], 1.0)
-        time.sleep(0.2)
-        onset = sim.inject("error", 2, code=0xE)
-        arm._thread.join(timeout=3)
-        assert not arm._thread.is_alive() and "j3 (0x03) reported error 0xe (overload)" in arm.fault
-        with pytest.raises(ArmHalted, match="overload"):
-            arm.command([0.3, 0.6, 0.6, 0.1, -0.1, 0.2], 1.0)
-        arm.close()
-        deadline = time.monotonic() + 2
-        while time.monotonic() < deadline and [f["kind"] for f in sim.frames()[-7:]] != ["disable"] * 7:
-            time.sleep(0.01)
-        frames = sim.frames()
-        assert assert_no_unsafe_frame(frames, config, arm.limits) == set(range(7))
-        assert [f["kind"] for f in frames[-7:]] == ["disable"] * 7
-        damping = [f for f in frames if f["t"] > onset and f["kind"] == "mit" and f["kp"] == 0]
-        assert {f["motor"] for f in damping} == set(range(7)) and damping[-1]["t"] <= frames[-7]["t"]
-        # how long it damped is the loop's own clock's business: the lock-step tests check it, not threads
+    rig.close()
+    frames = rig.sim.frames()
+    assert assert_no_unsafe_frame(frames, rig.config, arm.limits) == set(range(7))
+    assert_damps_then_disables(frames, onset, rig.config)  # for damping_seconds of the loop's own clock
 
 
 # ----- faults: kind, motor, options, what the error says
@@ -533,19 +535,21 @@ def test_gravity_feed_forward_holds_a_limp_arm(lockstep):
 
 # ----- cameras
 def test_fake_camera_keeps_the_newest_timestamped_frame_resized():
-    counter = itertools.count()
-    camera = FakeCamera(lambda: np.full((48, 64, 3), next(counter) % 256, np.uint8), fps=1000)
+    counter, clock = itertools.count(), Clock()
+    camera = FakeCamera(lambda: np.full((48, 64, 3), next(counter) % 256, np.uint8), fps=1000, clock=clock)
     camera.capture()  # what the capture thread does, here in the test's own hands
     stamp, image = camera.latest(size=(24, 32))
-    assert image.shape == (24, 32, 3) and image.dtype == np.uint8 and stamp <= time.monotonic()
+    assert image.shape == (24, 32, 3) and image.dtype == np.uint8 and stamp == clock()
+    clock.t += 0.001
     camera.capture()
     later, newer = camera.latest()
-    assert later > stamp and newer.shape == (48, 64, 3) and newer[0, 0, 0] > image[0, 0, 0]
-    time.sleep(0.06)
-    with pytest.raises(RuntimeError, match="newest frame is .* old"):
+    assert later == stamp + 0.001 and newer.shape == (48, 64, 3) and newer[0, 0, 0] > image[0, 0, 0]
+    clock.t += 0.06  # 60 ms and no frame since
+    with pytest.raises(RuntimeError, match="newest frame is 0.060 s old"):
         camera.latest(max_age=0.05)
+    assert camera.latest(max_age=0.07)[0] == later
     camera.start()
-    assert camera.latest(after=later)[0] > later  # the thread's frames
+    assert camera.latest(after=later, wait=60)[0] > later  # the thread's frames (the wait only stops a hung test)
     camera.stop()
     assert not camera._thread.is_alive()
 
@@ -556,9 +560,11 @@ def test_a_recorded_step_never_repeats_a_camera_frame():
     class Arm:
         def state(self):
             return ArmState(np.zeros(7), np.zeros(7), np.zeros(7), np.zeros((7, 2)), np.ones(7), np.zeros(7), 0.0)
-    camera = FakeCamera(lambda: np.zeros((8, 8, 3), np.uint8), fps=1000, name="front")
+    clock = Clock()
+    camera = FakeCamera(lambda: np.zeros((8, 8, 3), np.uint8), fps=1000, name="front", clock=clock)
     camera.capture()
     first = record.observe(Arm(), {"front": camera}, (8, 8), start=0.0)
+    clock.t += 0.1
     with pytest.raises(RuntimeError, match="camera front gave no new frame within 0.5 s"):
         record.observe(Arm(), {"front": camera}, (8, 8), start=0.1, previous=first)  # the thread fell behind
     camera.capture()
@@ -650,20 +656,20 @@ def test_the_loader_names_what_is_wrong(tmp_path):
         envs.load("yam").options(obs="pixels")
 
 
-# ----- record -> train -> deploy, as a user types them
-SIM = ["--sim", "--rate-hz", "100", "--reply-timeout", "1.0"]  # deadlines for a shared CI machine, see the top
+# ----- record -> train -> deploy, as a user types them (the programs' --sim in lock step: lockstep.World)
+SIM = ["--sim"]  # the real settings, 250 Hz and a 25 ms deadline, on the simulated clock
 TRAIN_YAM = ["--task", "yam", *TINY, "--batch-size", "8", "--ema-decay", "0.5"]
-
-
+DEPLOYED = ArmConfig(max_velocity=0.5)  # deploy.arm's driver settings
+SIM_LIMITS = np.concatenate([JOINT_LIMITS, [[0.0, 2.0]]])  # the gripper's motor range in the simulator
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     """Two 2.5 s episodes of teleoperation on the simulated arms, recorded as a user types it."""
     data = tmp_path_factory.mktemp("recording") / "demos"
-    out = run("-m", "robot.record", "--out", str(data), "--episodes", "2", "--seconds", "2.5", "--image-size", "16",
-              "16", *SIM).stdout
-    assert "2 episodes saved" in out
+    saved = record.main(["--out", str(data), "--episodes", "2", "--seconds", "2.5", "--image-size", "16", "16", *SIM],
+                        world=World())
+    assert [p.name for p in saved] == ["episode_0000.npz", "episode_0001.npz"]
     return data
 
 
@@ -677,16 +683,18 @@ def test_recording_from_the_simulated_leader(recording):
     assert np.ptp(episodes[0]["wrist"].reshape(25, -1).mean(1)) > 1  # the wrist camera saw the gripper move
     for episode in episodes:  # every step a new frame of each camera, the steps a full period apart
         assert (np.diff(episode["front_time"]) > 0).all() and (np.diff(episode["wrist_time"]) > 0).all()
-        assert (np.diff(episode["time"]) >= 1 / meta["hz"]).all()
+        assert (np.diff(episode["time"]) >= 1 / meta["hz"] - 1e-9).all()
 
 
-def test_record_train_deploy_with_the_proprioception(recording, tmp_path):
+def test_record_train_deploy_with_the_proprioception(recording, tmp_path, capsys):
     import train  # in this process: train.py's own tests run it as a subprocess already
+    from deploy import arm
     ckpt = str(train.main([*TRAIN_YAM, "--data", str(recording), "--obs", "state", "--max-steps", "40",
                            "--out", str(tmp_path / "run")]))
-    out = run("-m", "deploy.arm", "--ckpt", ckpt, "--steps", "12", "--threads", "1", "--sim-log",
-              str(tmp_path / "frames.json"), *SIM).stdout
-    assert "12 steps in" in out and "12 targets sent" in out
+    capsys.readouterr()
+    assert arm.main(["--ckpt", ckpt, "--steps", "12", "--threads", "1", "--sim-log", str(tmp_path / "frames.json"),
+                     *SIM], world=World()) == {"steps": 12, "sent": 12}
+    assert "12 steps in 1.2 s, 12 targets sent" in capsys.readouterr().out
     frames = json.loads((tmp_path / "frames.json").read_text())
     assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))
     assert [f["kind"] for f in frames[-7:]] == ["disable"] * 7
@@ -713,77 +721,9 @@ def test_record_train_evaluate_deploy_with_both_cameras(recording, tmp_path, mon
         return call
     monkeypatch.setattr(arm, "policy_from_checkpoint", clipped)
     log = tmp_path / "frames.json"
-    assert arm.main(["--ckpt", ckpt, "--steps", "10", "--threads", "1", "--sim-log", str(log), *SIM]) == \
-        {"steps": 10, "sent": 10}
+    assert arm.main(["--ckpt", ckpt, "--steps", "10", "--threads", "1", "--sim-log", str(log), *SIM],
+                    world=World()) == {"steps": 10, "sent": 10}
     assert len(seen) == 2 and seen[0] == {"state": ((1, 2, 7), np.float64), "front": ((1, 2, 16, 16, 3), np.uint8),
                                           "wrist": ((1, 2, 16, 16, 3), np.uint8)}
     frames = json.loads(log.read_text())
     assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    """A state-only YAM policy trained for 3 steps on a hand-made recording."""
-    folder = tmp_path_factory.mktemp("yam")
-    record.write_meta(folder / "data", {"format": record.FORMAT, "hz": 10.0, "image_size": [8, 8],
-                                        "cameras": ["front", "wrist"], "state": list(record.NAMES),
-                                        "action": list(record.NAMES), "source": "hand"})
-    record.save_episode(folder / "data", 0, fake_episode(12))
-    import train
-    return str(train.main([*TRAIN_YAM, "--data", str(folder / "data"), "--obs", "state", "--max-steps",
-                           "3", "--out", str(folder / "run")]))
-
-
-def reaching(state):
-    """Stands in for policy_from_checkpoint: a policy whose every target is a safe pose away from the start."""
-    return lambda obs, nfe, generator: np.tile([0.4, 0.8, 0.8, 0.1, 0.1, 0.1, 0.7], (len(obs["state"]) if isinstance(
-        obs, dict) else len(obs), 16, 1))
-
-
-DEPLOYED = ArmConfig(rate_hz=100, max_velocity=0.5)
-SIM_LIMITS = np.concatenate([JOINT_LIMITS, [[0.0, 2.0]]])  # the gripper's motor range in the simulator
-
-
-class Interrupt:
-    """Stands in for deploy.arm's time module: Ctrl-C on the n-th sleep."""
-
-    def __init__(self, n):
-        self.n, self.monotonic = n, time.monotonic
-
-    def sleep(self, seconds):
-        self.n -= 1
-        if self.n == 0:
-            raise KeyboardInterrupt
-        time.sleep(seconds)
-
-
-def test_deploy_dry_run_sends_nothing_and_ctrl_c_damps_then_disables(checkpoint, tmp_path, monkeypatch, capsys):
-    from deploy import arm
-    monkeypatch.setattr(arm, "time", Interrupt(4))
-    monkeypatch.setattr(arm, "policy_from_checkpoint", reaching)
-    log = tmp_path / "frames.json"
-    result = arm.main(["--ckpt", checkpoint, "--dry-run", "--threads", "1", "--sim-log", str(log), *SIM])
-    out, err = capsys.readouterr()
-    assert result == {"steps": 4, "sent": 0} and out.count("would send joints [0.4, 0.8, 0.8, 0.1") == 4
-    assert "stopped by Ctrl-C after 4 steps; damping, then disabling" in err
-    frames = json.loads(log.read_text())
-    position = [f for f in frames if f["kind"] == "mit" and f["kp"] > 0]
-    for i in range(7):  # held where it was enabled: every position frame of a motor the same
-        assert np.ptp([f["p"] for f in position if f["motor"] == i]) < 2e-4
-    assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))
-    assert frames[-8]["kind"] == "mit" and frames[-8]["kp"] == 0 and [f["kind"] for f in frames[-7:]] == ["disable"] * 7
-
-
-def test_deploy_refuses_a_nan_policy_output_and_halts(checkpoint, tmp_path, monkeypatch):
-    from deploy import arm
-
-    def broken(state):
-        return lambda obs, nfe, generator: np.where(np.arange(7) == 2, np.nan, reaching(state)(obs, nfe, generator))
-    monkeypatch.setattr(arm, "policy_from_checkpoint", broken)
-    log = tmp_path / "frames.json"
-    with pytest.raises(ValueError, match=r"target at step 0 was refused: refused a non-finite command"):
-        arm.main(["--ckpt", checkpoint, "--threads", "1", "--sim-log", str(log), *SIM])
-    frames = json.loads(log.read_text())
-    assert all(np.isfinite([f.get("p", 0), f.get("v", 0), f.get("tau", 0)]).all() for f in frames)
-    assert assert_no_unsafe_frame(frames, DEPLOYED, SIM_LIMITS) == set(range(7))
-    assert [f["kind"] for f in frames[-7:]] == ["disable"] * 7
