@@ -1,20 +1,24 @@
 """Table I of the paper: spherical LASA, ten characters, median DTW and Jerk at NFE 1, 2, 5 and 10.
 
-    python -m benchmarks.lasa_table [--quick] [--jobs N] [--out runs/lasa_table]
+    python -m benchmarks.lasa_table [--quick] [--seeds 0 1 2] [--jobs N] [--out runs/lasa_table] [--results results]
 
-Trains rfmp, rmfp-v and rmfp-x1 on each of the ten characters with train.py (seeded; an interrupted
-table resumes where it stopped: finished runs are kept, unfinished ones continue from their
+Trains rfmp, rmfp-v and rmfp-x1 on each of the ten characters with train.py, once per seed (seeded; an
+interrupted table resumes where it stopped: finished runs are kept, unfinished ones continue from their
 checkpoint), evaluates every run with eval.py, and prints the median over characters of each run's
-median over starts, beside the paper's numbers. Runs go to parallel processes of one torch thread each.
-Writes table.json and nfe_sweep.png to the output folder. The diffusion baselines are optional arms:
---methods rfmp rmfp-v rmfp-x1 rdp-eps rdp-x (and dp); the paper's Table I has no row for them. --quick trains each run for a fraction of the
-default budget (a rough table in under 30 minutes on 2 cores); extra options after -- go to train.py.
+median over starts (the mean of those medians over the seeds), beside the paper's numbers. Runs go to parallel
+processes of one torch thread each. Writes table.json and nfe_sweep.png to the output folder, and the result file
+table1_lasa.json to --results (benchmarks/results.py; the figure to docs/figures/table1_lasa.png, or beside the
+result file when --results is another folder). The diffusion baselines are optional arms:
+--methods rfmp rmfp-v rmfp-x1 rdp-eps rdp-x (and dp); the paper's Table I has no row for them. --quick trains each run
+for a sixth of the default budget (a rough table in under 30 minutes on 2 cores; a run that short warms up over a
+quarter of its steps, train.py's warmup_cosine); extra options after -- go to train.py.
 """
 import concurrent.futures
 import dataclasses
 import json
 import os
 import pathlib
+import statistics
 import sys
 import time
 
@@ -25,6 +29,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 import cli
 from envs.lasa import BENCHMARK
 from policy import PAPER_NAMES
+from benchmarks import results, runs as run_files
 from benchmarks.runs import train_and_eval
 
 NFES = (1, 2, 5, 10)
@@ -43,14 +48,16 @@ class Args:
     """methods to train and compare"""
     shapes: tuple[str, ...] = BENCHMARK
     """LASA characters of the table"""
-    seed: int = 0
-    """seed of every run"""
+    seeds: tuple[int, ...] = (0,)
+    """training seeds: one run per seed, character and method; the table gives the mean over seeds"""
     epochs: int = 0
     """epochs per run (0: train.py's default, or a sixth of it with --quick)"""
     quick: bool = False
     """a short budget per run, for a rough table in under 30 minutes on 2 cores"""
     jobs: int = 0
     """parallel training processes (0: one per CPU core)"""
+    results: str = run_files.DEFAULT_RESULTS
+    """folder of the result file table1_lasa.json (benchmarks/results.py)"""
 
 
 def default_epochs():
@@ -58,14 +65,20 @@ def default_epochs():
     return EPOCHS
 
 
-def summarise(runs, methods):
-    """{method: [(median DTW, median Jerk) over characters, per NFE]}."""
-    table = {}
+def summarise(runs, methods, seeds):
+    """({method: [(median DTW, median Jerk) over characters, per NFE]}, the mean over seeds; {method: {seed: the
+    same, of that seed's runs}})."""
+    per_seed = {}
     for method in methods:
-        per_shape = [r["results"] for (m, _), r in runs.items() if m == method]
-        table[method] = [(float(np.median([res[i]["dtw"] for res in per_shape])),
-                          float(np.median([res[i]["jerk"] for res in per_shape]))) for i in range(len(NFES))]
-    return table
+        per_seed[method] = {}
+        for seed in seeds:
+            per_shape = [r["results"] for (m, _, s), r in runs.items() if m == method and s == seed]
+            per_seed[method][seed] = [(float(np.median([res[i]["dtw"] for res in per_shape])),
+                                       float(np.median([res[i]["jerk"] for res in per_shape])))
+                                      for i in range(len(NFES))]
+    table = {method: [tuple(statistics.fmean(per_seed[method][seed][i][k] for seed in seeds) for k in range(2))
+                      for i in range(len(NFES))] for method in methods}
+    return table, per_seed
 
 
 def format_table(table):
@@ -99,33 +112,70 @@ def plot(table, path):
     plt.close(fig)
 
 
+def seed_keys(seeds, per_seed):
+    """table.json's seeds: "seed" as before for one; "seeds" and the table of each seed for several."""
+    return {"seed": seeds[0]} if len(seeds) == 1 else {"seeds": list(seeds), "per_seed": per_seed}
+
+
+def record(args, argv, epochs, per_seed, runs, example, load, figure):
+    """results/table1_lasa.json: a row per method and NFE, the mean over seeds of the median DTW and Jerk."""
+    rows, paper = [], []
+    for method in args.methods:
+        name = PAPER_NAMES.get(method, method)
+        for i, nfe in enumerate(NFES):
+            rows.append(run_files.seeded_row(name, nfe, dtw=[per_seed[method][s][i][0] for s in args.seeds],
+                                             jerk=[per_seed[method][s][i][1] for s in args.seeds]))
+            if method in PAPER:
+                paper.append({"method": name, "nfe": nfe, "dtw": PAPER[method][i][0], "jerk": PAPER[method][i][1]})
+    characters = f"{len(args.shapes)} character{'s' * (len(args.shapes) != 1)}"
+    budget = run_files.budget_of(list(runs.values())) + f"; {characters}, one run each per method and seed"
+    return results.record(
+        "table1_lasa", rows=rows, paper=paper,
+        metrics=[results.Metric("dtw", "DTW", ".3f"), results.Metric("jerk", "Jerk", ".0f")],
+        commands=[run_files.command_line("lasa_table", argv), *example], seeds=args.seeds, budget=budget,
+        code=["envs/lasa.py", "benchmarks/runs.py", "benchmarks/lasa_table.py"], timing=load.summary(),
+        figure=figure, extra={"shapes": list(args.shapes), "epochs": epochs},
+        results=run_files.results_folder(args.results))
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     split = argv.index("--") if "--" in argv else len(argv)
     args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
     epochs = args.epochs or (max(1, default_epochs() // 6) if args.quick else default_epochs())
-    if args.quick and "--warmup-steps" not in extra:
-        extra = [*extra, "--warmup-steps", "100"]  # the paper's 500 would outlast a quick run
     out = ROOT / args.out
-    jobs = [(m, s) for s in args.shapes for m in args.methods]
-    start, runs = time.time(), {}
-    with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-        futures = {pool.submit(train_and_eval, out / f"{s}-{m}-seed{args.seed}",
-                               ["--task", "lasa", "--method", m, "--data", s, "--seed", args.seed, *extra],
-                               ["--nfe", *NFES], epochs): (m, s) for m, s in jobs}
-        for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-            runs[futures[future]] = future.result()[0]
-            print(f"[{i}/{len(jobs)}] {futures[future][1]} {futures[future][0]} done ({time.time() - start:.0f} s)", flush=True)
-    table = summarise(runs, args.methods)
-    text = format_table(table)
-    print(f"\nTable I, spherical LASA, {len(args.shapes)} characters, {epochs} epochs per run, seed {args.seed} "
-          f"({time.time() - start:.0f} s); ours, paper's in brackets:\n{text}")
-    per_shape = {f"{s} {m}": [{k: r[k] for k in ("nfe", "dtw", "jerk")} for r in run["results"]]
-                 for (m, s), run in sorted(runs.items(), key=lambda kv: kv[0][::-1])}
-    (out / "table.json").write_text(json.dumps({"epochs": epochs, "seed": args.seed, "nfe": NFES, "table": table,
-                                                "paper": PAPER, "runs": per_shape}, indent=2))
-    plot(table, out / "nfe_sweep.png")
-    print(f"written: {out / 'table.json'}, {out / 'nfe_sweep.png'}")
+    jobs = [(m, s, seed) for seed in args.seeds for s in args.shapes for m in args.methods]
+
+    def options(m, s, seed):
+        return (out / f"{s}-{m}-seed{seed}", ["--task", "lasa", "--method", m, "--data", s, "--seed", seed, *extra],
+                ["--nfe", *NFES], epochs)
+
+    with results.LoadSampler() as load:
+        start, runs = time.time(), {}
+        with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
+            futures = {pool.submit(train_and_eval, *options(*job)): job for job in jobs}
+            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                runs[futures[future]] = future.result()[0]
+                m, s, seed = futures[future]
+                print(f"[{i}/{len(jobs)}] {s} {m}" + (f" seed {seed}" if len(args.seeds) > 1 else "")
+                      + f" done ({time.time() - start:.0f} s)", flush=True)
+        table, per_seed = summarise(runs, args.methods, args.seeds)
+        text = format_table(table)
+        seeds = (f"seed {args.seeds[0]}" if len(args.seeds) == 1
+                 else f"the mean over seeds {', '.join(map(str, args.seeds))}")
+        print(f"\nTable I, spherical LASA, {len(args.shapes)} characters, {epochs} epochs per run, {seeds} "
+              f"({time.time() - start:.0f} s); ours, paper's in brackets:\n{text}")
+        per_shape = {f"{s} {m}" + (f" seed{seed}" if len(args.seeds) > 1 else ""):
+                     [{k: r[k] for k in ("nfe", "dtw", "jerk")} for r in run["results"]]
+                     for (m, s, seed), run in sorted(runs.items(), key=lambda kv: (kv[0][2], kv[0][1], kv[0][0]))}
+        (out / "table.json").write_text(json.dumps({"epochs": epochs, **seed_keys(args.seeds, per_seed), "nfe": NFES,
+                                                    "table": table, "paper": PAPER, "runs": per_shape}, indent=2))
+        plot(table, out / "nfe_sweep.png")
+        print(f"written: {out / 'table.json'}, {out / 'nfe_sweep.png'}")
+        figure = run_files.publish_figure(out / "nfe_sweep.png", "table1_lasa", args.results)
+    example = run_files.example_commands(*options(*jobs[0]))
+    path = record(args, argv, epochs, per_seed, runs, example, load, figure)
+    print(f"written: {path}")
 
 
 if __name__ == "__main__":

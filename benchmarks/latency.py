@@ -1,7 +1,7 @@
 """Per-chunk inference latency at batch 1, every method at NFE 1, 2, 5 and 10, beside one bare forward.
 
     python -m benchmarks.latency [--repeats 100] [--threads 2] [--compile] [--onnx] [--settings LASA Cameras]
-                                 [--device cuda]
+                                 [--device cuda] [--results results]
 
 A chunk is the whole policy call: an observation stack in (numpy), normalisation, encoding, the
 sampler's start, `nfe` network evaluations and the manifold maps, an action chunk on the manifold out
@@ -17,11 +17,13 @@ nine keypoints of the block, action on S^2) and Franka Kitchen (the 60-number st
 R^3 x S^3 x R^2), with train.py's default widths; on request (--settings Push-T-DP) Push-T's with
 Diffusion Policy's widths (256, 512, 1024), for reference, and (--settings Cameras) the arm's two-camera
 policy: the 7 joint numbers and two 96 x 96 cameras (front, wrist), each through its ResNet-18, action in R^7.
+Writes the result file latency.json to --results (benchmarks/results.py): a row per network and method.
 """
 import dataclasses
 import functools
 import pathlib
 import statistics
+import sys
 import tempfile
 import time
 
@@ -30,6 +32,7 @@ import torch
 from tqdm import tqdm
 
 import cli
+from benchmarks import results, runs as run_files
 from manifolds import Euclidean, Power, Product, Sphere
 from priors import make_prior
 from policy import METHODS, PAPER_NAMES, Normalizer, Policy, as_observation, build_net, make_method, select
@@ -62,6 +65,8 @@ class Args:
     """which networks to time, of LASA, Push-T, Kitchen, Push-T-DP and Cameras"""
     device: str = "cpu"
     """where the policy runs: cpu, or cuda (eager and --compile; onnxruntime runs on the CPU only)"""
+    results: str = run_files.DEFAULT_RESULTS
+    """folder of the result file latency.json (benchmarks/results.py)"""
 
 
 def interleaved_medians_ms(groups, repeats, blocks=20, warmup=2):
@@ -130,6 +135,7 @@ def exported(policy, meta, folder, threads):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = cli.parse(Args, argv, description=__doc__)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -146,6 +152,28 @@ def main(argv=None):
     deploy = [v for v, on in (("compiled", args.compile), ("onnxruntime", args.onnx)) if on]
     where = torch.cuda.get_device_name() if args.device == "cuda" else f"{torch.get_num_threads()} threads"
     print(f"torch {torch.__version__}, {where}; median of {args.repeats} rounds at batch 1, ms")
+    with results.LoadSampler() as load:
+        rows, ratios, sizes = measure(args, deploy)
+    metrics = [results.Metric("bare_ms", "bare forward ms", ".3f"),
+               *(results.Metric(f"nfe{n}_ms", f"NFE {n} ms", ".3f") for n in NFES),
+               results.Metric("nfe1_over_bare", "NFE 1 / forward", ".2f"),
+               *(results.Metric(f"{v}_ms", f"{v} NFE 1 ms", ".3f") for v in deploy)]
+    notes = [f"{setting}: RFM at NFE 10 takes {{ratios[{setting}][{head}]:.1f}} times {head}'s NFE 1."
+             for setting, heads in ratios.items() for head in heads]
+    budget = (f"batch 1, median of {args.repeats} rounds ({where}, on {args.device}); random weights (seed 0), "
+              "train.py's default UNet widths unless the network's name says otherwise")
+    path = results.record(
+        "latency", rows=rows, metrics=metrics, commands=[run_files.command_line("latency", argv)], seeds=[0],
+        budget=budget, code=["benchmarks/latency.py", *(["deploy/export.py"] if args.onnx else [])],
+        timing=load.summary(), notes=notes, results=run_files.results_folder(args.results),
+        extra={"device": where, "parameters_millions": sizes, "settings": list(args.settings), "ratios": ratios})
+    print(f"written: {path}")
+
+
+def measure(args, deploy):
+    """Print the tables; returns the result file's rows, {setting: {head: RFM at NFE 10 over head at NFE 1}} and
+    {setting: millions of parameters}."""
+    rows, ratios, sizes = [], {}, {}
     folder = tempfile.TemporaryDirectory()
     for setting in args.settings:
         groups = {}
@@ -160,13 +188,19 @@ def main(argv=None):
                 groups[name]["onnxruntime"] = functools.partial(exported(policy, meta, folder.name,
                                                                          torch.get_num_threads()), obs)
         ms = interleaved_medians_ms(groups, args.repeats)
-        print(f"\n{setting} (eager; {sum(p.numel() for p in policy.net.parameters()) / 1e6:.2f} M parameters)")
+        sizes[setting] = sum(p.numel() for p in policy.net.parameters()) / 1e6
+        for name in args.methods:
+            rows.append({"method": f"{setting} {PAPER_NAMES[name]}", "nfe": None, "setting": setting,
+                         "bare_ms": ms[name, "bare"], **{f"nfe{n}_ms": ms[name, n] for n in NFES},
+                         "nfe1_over_bare": ms[name, 1] / ms[name, "bare"], **{f"{v}_ms": ms[name, v] for v in deploy}})
+        print(f"\n{setting} (eager; {sizes[setting]:.2f} M parameters)")
         print(f"{'method':<9}| {'bare fwd':>8} | " + " | ".join(f"NFE {n:<3}" for n in NFES) + " | NFE 1 / fwd")
         for name in args.methods:
             print(f"{PAPER_NAMES[name]:<9}| {ms[name, 'bare']:8.3f} | "
                   + " | ".join(f"{ms[name, n]:7.3f}" for n in NFES) + f" | {ms[name, 1] / ms[name, 'bare']:.2f}x")
         for head in ("rmfp-x1", "rmfp-v") if "rfmp" in args.methods else ():
             if head in args.methods:
+                ratios.setdefault(setting, {})[PAPER_NAMES[head]] = ms["rfmp", 10] / ms[head, 1]
                 print(f"RFM at NFE 10 / {PAPER_NAMES[head]} at NFE 1: {ms['rfmp', 10] / ms[head, 1]:.1f}x")
         if deploy:
             print(f"\n{setting} at NFE 1: the policy call, eager" + "".join(f", {v}" for v in deploy)
@@ -179,6 +213,7 @@ def main(argv=None):
                       + " | ".join(f"{t:11.3f}" for t in row[1:]) + " | "
                       + " | ".join(f"{t / ms[name, 'bare']:12.2f}x" for t in row))
     folder.cleanup()
+    return rows, ratios, sizes
 
 
 if __name__ == "__main__":

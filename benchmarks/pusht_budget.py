@@ -1,24 +1,30 @@
 """Spherical Push-T against the training budget: where more compute takes each method (Table II's protocol).
 
-    python -m benchmarks.pusht_budget [--methods rmfp-v rfmp] [--epochs 5 10 20] [--jobs 2] [--out runs/pusht_budget]
+    python -m benchmarks.pusht_budget [--methods rmfp-v rfmp] [--epochs 5 10 20] [--seeds 0] [--jobs 2]
+                                      [--out runs/pusht_budget] [--results results]
 
-Trains each method at each budget (epochs of the training windows; train.py, seeded, resumable, on the human
-demonstrations where ../shared/data holds them, as benchmarks/pusht_table.py), evaluates each run on the 50
-evaluation episodes at NFE 1, 2, 5 and 10, prints coverage against training steps with the wall times, and
-draws coverage at NFE 1 and 10 against steps, the paper's Table II values beside, to budget.png. A budget
+Trains each method at each budget (epochs of the training windows, each run with its own warm-up and cosine decay;
+a run shorter than four warm-ups, 2000 steps at train.py's 500, warms up over a quarter of its steps; train.py,
+seeded, once per --seeds, resumable, on the human
+demonstrations where benchmarks/pusht_table.py finds them), evaluates each run on the 50 evaluation episodes at
+NFE 1, 2, 5 and 10, prints coverage against training steps with the wall times, and draws coverage at NFE 1 and
+10 against steps, the paper's Table II values beside, to budget.png. A budget
 equal to the one of the Table II runs in --table reuses those runs (same folder, same evaluation), so the
-curve's last point is Table II's entry. Writes budget.json and budget.png to the output folder; options
-after -- go to train.py.
+curve's last point is Table II's entry. Writes budget.json and budget.png to the output folder, and the result
+file pusht_budget.json to --results (benchmarks/results.py; the figure to docs/figures/pusht_budget.png, or beside
+the result file when --results is another folder); options after -- go to train.py.
 """
 import concurrent.futures
 import dataclasses
 import json
 import os
+import statistics
 import sys
 import time
 
 import cli
 from benchmarks.pusht_table import HUMAN_DATA, NFES, PAPER, ROOT
+from benchmarks import results as result_files, runs as run_files
 from benchmarks.runs import train_and_eval
 from envs import pusht
 from policy import PAPER_NAMES
@@ -36,15 +42,17 @@ class Args:
     """the Table II folder whose runs are reused at its own budget (table.json's epochs)"""
     data: str = ""
     """demonstrations ('': the human ones if present, else the expert's, as benchmarks.pusht_table)"""
-    seed: int = 0
-    """seed of every run"""
+    seeds: tuple[int, ...] = (0,)
+    """training seeds: one run per seed, method and budget; each point is the mean over seeds"""
     episodes: int = 50
     """evaluation episodes per NFE"""
     jobs: int = 2
     """parallel training processes"""
+    results: str = run_files.DEFAULT_RESULTS
+    """folder of the result file pusht_budget.json (benchmarks/results.py)"""
 
 
-def draw(results, path):
+def draw(results, path, episodes=50):
     """Coverage at NFE 1 and at NFE 10 against training steps, one line per method, the paper's entry dashed."""
     import matplotlib
     matplotlib.use("Agg")
@@ -65,9 +73,39 @@ def draw(results, path):
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("coverage score (%)")
     axes[1].legend(fontsize=8, loc="lower right")
-    fig.suptitle("Spherical Push-T, 50 episodes per point; dashed: the paper's Table II", fontsize=10)
+    fig.suptitle(f"Spherical Push-T, {episodes} episodes per point; dashed: the paper's Table II", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+
+
+def record(args, argv, data, results, per_seed_of, scores, example, load, figure):
+    """results/pusht_budget.json: a row per method, budget and NFE ("RMF-v 720 steps"), the coverage (mean over
+    seeds); the paper's Table II values (at its full budget) in paper_full_budget and a note."""
+    rows = []
+    for method, runs in results.items():
+        name = PAPER_NAMES.get(method, method)
+        distinct = len({r["steps"] for r in runs}) == len(runs)  # else (--max-steps) the epochs tell them apart
+        for r in runs:
+            epochs = f"{r['epochs']} epoch{'s' * (r['epochs'] != 1)}"
+            label = f"{name} {r['steps']} steps" if distinct else f"{name} {epochs}, {r['steps']} steps"
+            for i, nfe in enumerate(NFES):
+                rows.append({**run_files.seeded_row(label, nfe,
+                                                    coverage=[c[i] for c in per_seed_of[method, r["epochs"]]]),
+                             "steps": r["steps"], "epochs": r["epochs"]})
+    full = {PAPER_NAMES.get(m, m): PAPER[m] for m in args.methods if m in PAPER}
+    notes = [f"The paper's Table II at its full budget, NFE {', '.join(map(str, NFES))}: "
+             + "; ".join(f"{name} " + ", ".join(f"{{paper_full_budget[{name}][{i}]}}" for i in range(len(NFES)))
+                         for name in full) + "."] if full else []
+    budget = (run_files.budget_of(scores, data=data, per="") + "; one run per budget with its own warm-up and "
+              "cosine decay (a run shorter than four warm-ups warms up over a quarter of its steps)")
+    return result_files.record(
+        "pusht_budget", rows=rows, episodes=args.episodes,
+        metrics=[result_files.Metric("coverage", "coverage %", ".1f")],
+        commands=[run_files.command_line("pusht_budget", argv), *example], seeds=args.seeds, budget=budget,
+        code=["envs/pusht.py", *([] if data.endswith(".zarr") else ["envs/experts/pusht.py"]),  # the expert's data
+              "benchmarks/runs.py", "benchmarks/pusht_table.py", "benchmarks/pusht_budget.py"],
+        timing=load.summary(), figure=figure, notes=notes, extra={"paper_full_budget": full},
+        results=run_files.results_folder(args.results))
 
 
 def main(argv=None):
@@ -78,42 +116,61 @@ def main(argv=None):
     table_file = ROOT / args.table / "table.json"
     table_epochs = json.loads(table_file.read_text())["epochs"] if table_file.exists() else None
     out = ROOT / args.out
-    start = time.time()
     jobs = {}
     for method in args.methods:
         for epochs in args.epochs:
-            reused = epochs == table_epochs
-            folder = ROOT / args.table / f"{method}-seed{args.seed}" if reused else out / f"{method}-e{epochs}-seed{args.seed}"
-            jobs[(method, epochs)] = folder
+            for seed in args.seeds:
+                reused = epochs == table_epochs
+                folder = (ROOT / args.table / f"{method}-seed{seed}" if reused
+                          else out / f"{method}-e{epochs}-seed{seed}")
+                jobs[(method, epochs, seed)] = (folder, ["--task", "pusht", "--method", method, "--data", data,
+                                                         "--seed", seed, *extra],
+                                                ["--nfe", *NFES, "--episodes", args.episodes], epochs)
     order = sorted(jobs, key=lambda job: -job[1])  # the longest runs first
-    done = {}
-    with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-        futures = {pool.submit(train_and_eval, jobs[job], ["--task", "pusht", "--method", job[0], "--data", data,
-                                                           "--seed", args.seed, *extra],
-                               ["--nfe", *NFES, "--episodes", args.episodes], job[1]): job for job in order}
-        for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-            done[futures[future]] = future.result()
-            print(f"[{i}/{len(order)}] {futures[future][0]} at {futures[future][1]} epochs done "
-                  f"({time.time() - start:.0f} s)", flush=True)
-    results = {m: [{"epochs": e, "steps": done[(m, e)][0]["step"], "train_s": done[(m, e)][1].get("train_s"),
-                    "coverage": [r["coverage"] for r in done[(m, e)][0]["results"]]}
-                   for e in sorted(args.epochs)] for m in args.methods}
-    lines = [f"Spherical Push-T against the training budget, trained on {data}, seed {args.seed}, coverage (%) over "
-             f"{args.episodes} episodes ({time.time() - start:.0f} s; load average {os.getloadavg()[0]:.1f})",
-             "Method    epochs  steps  train s " + "".join(f"| NFE {n:<3}" for n in NFES)]
-    for method, runs in results.items():
-        for r in runs:
-            train = "kept" if r["train_s"] is None else f"{r['train_s']:.0f}"
-            lines.append(f"{PAPER_NAMES.get(method, method):<10}{r['epochs']:>6} {r['steps']:>6} {train:>8} "
-                         + "".join(f"| {c:<7.1f}" for c in r["coverage"]))
-        if method in PAPER:
-            lines.append(f"{'  paper':<10}{'':>6} {'':>6} {'':>8} " + "".join(f"| {c:<7.1f}" for c in PAPER[method]))
-    print("\n".join(lines))
-    out.mkdir(parents=True, exist_ok=True)
-    draw(results, out / "budget.png")
-    (out / "budget.json").write_text(json.dumps({"data": data, "seed": args.seed, "episodes": args.episodes,
-                                                "nfe": NFES, "results": results, "paper": PAPER}, indent=2))
-    print(f"written: {out / 'budget.json'}, {out / 'budget.png'}")
+    several = len(args.seeds) > 1
+    with result_files.LoadSampler() as load:
+        start = time.time()
+        done = {}
+        with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
+            futures = {pool.submit(train_and_eval, *jobs[job]): job for job in order}
+            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                method, epochs, seed = job = futures[future]
+                done[job] = future.result()
+                print(f"[{i}/{len(order)}] {method} at {epochs} epochs" + (f", seed {seed}," if several else "")
+                      + f" done ({time.time() - start:.0f} s)", flush=True)
+        results, per_seed_of = {}, {}
+        for m in args.methods:
+            results[m] = []
+            for e in sorted(args.epochs):
+                per_seed = per_seed_of[m, e] = [[r["coverage"] for r in done[(m, e, s)][0]["results"]]
+                                                for s in args.seeds]
+                first = done[(m, e, args.seeds[0])]
+                results[m].append({"epochs": e, "steps": first[0]["step"], "train_s": first[1].get("train_s"),
+                                   "coverage": [statistics.fmean(c) for c in zip(*per_seed)],
+                                   **({"coverage_seeds": per_seed} if several else {})})
+        seeds = f"seed {args.seeds[0]}" if not several else f"the mean over seeds {', '.join(map(str, args.seeds))}"
+        lines = [f"Spherical Push-T against the training budget, trained on {data}, {seeds}, coverage (%) over "
+                 f"{args.episodes} episodes ({time.time() - start:.0f} s; load average {os.getloadavg()[0]:.1f})",
+                 "Method    epochs  steps  train s " + "".join(f"| NFE {n:<3}" for n in NFES)]
+        for method, runs in results.items():
+            for r in runs:
+                train = "kept" if r["train_s"] is None else f"{r['train_s']:.0f}"
+                lines.append(f"{PAPER_NAMES.get(method, method):<10}{r['epochs']:>6} {r['steps']:>6} {train:>8} "
+                             + "".join(f"| {c:<7.1f}" for c in r["coverage"]))
+            if method in PAPER:
+                lines.append(f"{'  paper':<10}{'':>6} {'':>6} {'':>8} "
+                             + "".join(f"| {c:<7.1f}" for c in PAPER[method]))
+        print("\n".join(lines))
+        out.mkdir(parents=True, exist_ok=True)
+        draw(results, out / "budget.png", args.episodes)
+        seed_keys = {"seed": args.seeds[0]} if not several else {"seeds": list(args.seeds)}
+        (out / "budget.json").write_text(json.dumps({"data": data, **seed_keys, "episodes": args.episodes,
+                                                    "nfe": NFES, "results": results, "paper": PAPER}, indent=2))
+        print(f"written: {out / 'budget.json'}, {out / 'budget.png'}")
+        figure = run_files.publish_figure(out / "budget.png", "pusht_budget", args.results)
+    example = run_files.example_commands(*jobs[order[0]])
+    path = record(args, argv, data, results, per_seed_of, [done[job][0] for job in order], example, load, figure)
+    print(f"written: {path}")
 
 
 if __name__ == "__main__":

@@ -1,21 +1,27 @@
 """Table II of the paper: spherical Push-T, coverage score (%) at NFE 1, 2, 5 and 10.
 
-    python -m benchmarks.pusht_table [--quick] [--jobs N] [--episodes 50] [--out runs/pusht_table]
+    python -m benchmarks.pusht_table [--quick] [--seeds 0 1 2] [--jobs N] [--episodes 50] [--episodes-extra 500]
+                                     [--out runs/pusht_table] [--results results]
 
 Trains rdp-eps, rdp-x, rfmp, rmfp-v and rmfp-x1 with train.py (seeded; finished runs are kept and unfinished
-ones resume from their checkpoint) on Diffusion Policy's 206 human demonstrations, pusht_cchi_v7_replay.zarr,
-where ../shared/data/pusht holds them (or --data names them), else on the scripted expert's (generated if
-missing, python -m envs.experts.pusht); evaluates every run with eval.py on the 50 evaluation episodes and
-prints the table beside the paper's numbers, with our scripted expert's coverage score on the same
-episodes below. Runs go to parallel processes of one torch thread each. Writes
-table.json to the output folder. --quick trains each run for a fifth of the default budget; extra
-options after -- go to train.py.
+ones resume from their checkpoint) on Diffusion Policy's 206 human demonstrations, pusht_cchi_v7_replay.zarr
+(docs/usage.md says where to download it), where HUMAN_DATA finds them or --data names them, else on the
+scripted expert's (generated if missing, python -m envs.experts.pusht); evaluates every run with eval.py on the
+50 evaluation episodes and prints the table beside the paper's numbers, with our scripted expert's coverage
+score on the same episodes below. --seeds trains every method once per seed; the table gives the mean over them.
+--episodes-extra N scores every run a second time, on N episodes (eval.py into the run's eval_<N>.json, kept once
+written), and prints that table with the standard error across episodes. Runs go to parallel processes of one
+torch thread each. Writes table.json to the output folder and the result file table2_pusht.json to --results
+(benchmarks/results.py). --quick trains each run for a fifth of the default budget; extra options after -- go to
+train.py.
 """
 import concurrent.futures
 import dataclasses
 import json
+import math
 import os
 import pathlib
+import statistics
 import sys
 import time
 
@@ -27,7 +33,8 @@ import cli
 from envs import pusht
 from envs.experts.pusht import expert_episode, generate
 from policy import PAPER_NAMES
-from benchmarks.runs import train_and_eval
+from benchmarks import results, runs as run_files
+from benchmarks.runs import evaluate_again, train_and_eval
 
 NFES = (1, 2, 5, 10)
 HUMAN_DATA = "../shared/data/pusht/pusht_cchi_v7_replay.zarr"  # relative to the repository root
@@ -48,16 +55,21 @@ class Args:
     """methods to train and compare"""
     data: str = ""
     """demonstrations ('': the human ones at HUMAN_DATA if present, else the expert's, generated if missing)"""
-    seed: int = 0
-    """seed of every run"""
+    seeds: tuple[int, ...] = (0,)
+    """training seeds: one run per seed and method; the table gives the mean over seeds"""
     epochs: int = 0
     """epochs per run (0: the task's default, or a fifth of it with --quick)"""
     quick: bool = False
     """a fifth of the default budget per run, for a rough table"""
     episodes: int = 50
     """evaluation episodes per NFE (the protocol's 50)"""
+    episodes_extra: int = 0
+    """score every run a second time on this many episodes per NFE (500: a standard error across episodes a third
+    of 50's), into the run's eval_<N>.json (0: no second evaluation)"""
     jobs: int = 0
     """parallel training processes (0: one per CPU core)"""
+    results: str = run_files.DEFAULT_RESULTS
+    """folder of the result file table2_pusht.json (benchmarks/results.py)"""
 
 
 def expert_ceiling(episodes):
@@ -66,16 +78,82 @@ def expert_ceiling(episodes):
     return 100 * float(np.mean([pusht.reward_of(c) for c in best]))
 
 
-def format_table(table, ceiling):
-    cell = "| {:>5} {:<7}"
-    lines = ["Method    " + "".join(f"| NFE {n:<10}" for n in NFES),
+def format_table(table, ceiling, errors=None):
+    """The table beside the paper's; with errors ({method: per NFE}), each value ± its error; ceiling (None: no
+    row): the expert's."""
+    cell = "| {:>5} {:<7}" if errors is None else "| {:>10} {:<7}"
+    lines = ["Method    " + "".join(f"| NFE {n:<{10 if errors is None else 15}}" for n in NFES),
              "          " + "".join(cell.format("ours", "(paper)") for _ in NFES)]
     for method, row in table.items():
         paper = PAPER.get(method, [float("nan")] * len(NFES))
+        spread = [f" ± {e:.1f}" for e in errors[method]] if errors is not None else [""] * len(NFES)
         lines.append(f"{PAPER_NAMES.get(method, method):<10}" + "".join(
-            cell.format(f"{c:.1f}", f"({p:.1f})") for c, p in zip(row, paper)))
-    lines.append(f"{'Expert':<10}" + "".join(cell.format(f"{ceiling:.1f}", "") for _ in NFES))
+            cell.format(f"{c:.1f}{e}", f"({p:.1f})") for c, e, p in zip(row, spread, paper)))
+    if ceiling is not None:
+        lines.append(f"{'Expert':<10}" + "".join(cell.format(f"{ceiling:.1f}", "") for _ in NFES))
     return "\n".join(lines)
+
+
+def standard_error(per_seed_scores):
+    """The standard error (%) across episodes of a mean over seeds of per-episode scores (eval.py's per_episode, 0..1
+    each): the seeds' episode sets taken as independent."""
+    variances = [statistics.variance(scores) / len(scores) if len(scores) > 1 else float("nan")
+                 for scores in per_seed_scores]
+    return 100 * math.sqrt(sum(variances)) / len(variances)
+
+
+def summarise(runs, methods, seeds):
+    """{method: coverage (%) per NFE, the mean over seeds}, {method: [coverage per NFE, one list per seed]},
+    {method: standard error across episodes per NFE}."""
+    per_seed = {m: [[r["coverage"] for r in runs[m, s]["results"]] for s in seeds] for m in methods}
+    table = {m: [statistics.fmean(column) for column in zip(*per_seed[m])] for m in methods}
+    errors = {m: [standard_error([runs[m, s]["results"][i]["per_episode"] for s in seeds]) for i in range(len(NFES))]
+              for m in methods}
+    return table, per_seed, errors
+
+
+def seed_keys(seeds, key, per_seed):
+    """table.json's seeds: "seed" as before for one; "seeds" and the table of each seed for several."""
+    return {"seed": seeds[0]} if len(seeds) == 1 else {"seeds": list(seeds), f"{key}_seeds": per_seed}
+
+
+def record(args, argv, epochs, runs, summaries, ceiling, example, load):
+    """results/table2_pusht.json: a row per method and NFE, the coverage (mean over seeds) with the standard error
+    across episodes, and the second evaluation's where there is one."""
+    _, per_seed, errors = summaries[0]
+    extra = summaries[1] if len(summaries) > 1 else None  # the second evaluation's
+    rows, paper = [], []
+    for method in args.methods:
+        name = PAPER_NAMES.get(method, method)
+        for i, nfe in enumerate(NFES):
+            row = run_files.seeded_row(name, nfe, coverage=[c[i] for c in per_seed[method]])
+            row["coverage_se"] = errors[method][i]
+            if extra is not None:
+                row.update({k.replace("coverage", f"coverage_{args.episodes_extra}"): v for k, v in
+                            run_files.seeded_row(name, nfe, coverage=[c[i] for c in extra[1][method]]).items()
+                            if k.startswith("coverage")})
+                row[f"coverage_{args.episodes_extra}_se"] = extra[2][method][i]
+            rows.append(row)
+            if method in PAPER:
+                paper.append({"method": name, "nfe": nfe, "coverage": PAPER[method][i]})
+    metrics = [results.Metric("coverage", f"coverage % ({args.episodes} ep.)", ".1f")]
+    if extra is not None:
+        metrics += [results.Metric(f"coverage_{args.episodes_extra}", f"coverage % ({args.episodes_extra} ep.)", ".1f"),
+                    results.Metric(f"coverage_{args.episodes_extra}_se", "s.e.", ".1f")]
+    human = args.data.endswith(".zarr")
+    budget = run_files.budget_of(list(runs.values()), data=args.data)
+    notes = ["Our scripted expert on the same {episodes} evaluation episodes: {expert:.1f}% coverage."]
+    if extra is not None:
+        notes.append("s.e.: the standard error across the {episodes_extra} episodes of the second evaluation"
+                     + (" (of the mean over seeds, their episode sets taken as independent)."
+                        if len(args.seeds) > 1 else "."))
+    return results.record(
+        "table2_pusht", rows=rows, paper=paper, metrics=metrics, episodes=args.episodes,
+        commands=[run_files.command_line("pusht_table", argv), *example], seeds=args.seeds, budget=budget,
+        code=["envs/pusht.py", "envs/experts/pusht.py", "benchmarks/runs.py", "benchmarks/pusht_table.py"],
+        timing=load.summary(), notes=notes, results=run_files.results_folder(args.results),
+        extra={"expert": ceiling, "episodes_extra": args.episodes_extra or None, "epochs": epochs,
+               "human_demonstrations": human})
 
 
 def main(argv=None):
@@ -85,35 +163,72 @@ def main(argv=None):
     epochs = args.epochs or (max(1, pusht.EPOCHS // 5) if args.quick else pusht.EPOCHS)
     args.data = args.data or (HUMAN_DATA if (ROOT / HUMAN_DATA).exists() else pusht.DEFAULT_DATA)
     data = ROOT / args.data
-    start = time.time()
-    if not data.exists():  # once here, not in every parallel run
-        generate(data)
     out = ROOT / args.out
-    order = sorted(args.methods, key=lambda m: not m.startswith("rmfp"))  # the slowest runs first
-    runs, times = {}, {}
-    with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-        futures = {pool.submit(train_and_eval, out / f"{m}-seed{args.seed}",
-                               ["--task", "pusht", "--method", m, "--data", args.data, "--seed", args.seed, *extra],
-                               ["--nfe", *NFES, "--episodes", args.episodes], epochs): m for m in order}
-        for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-            method = futures[future]
-            runs[method], times[method] = future.result()
-            print(f"[{i}/{len(order)}] {method} done ({time.time() - start:.0f} s)", flush=True)
-    table = {m: [r["coverage"] for r in runs[m]["results"]] for m in args.methods}
-    ceiling = expert_ceiling(args.episodes)
-    steps = {m: runs[m]["step"] for m in args.methods}
-    print(f"\nTable II, spherical Push-T, coverage (%) over {args.episodes} episodes, trained on {args.data}, "
-          f"{epochs} epochs per run "
-          f"({', '.join(f'{PAPER_NAMES.get(m, m)} {s} steps' for m, s in steps.items())}), seed {args.seed} "
-          f"({time.time() - start:.0f} s); ours, paper's in brackets; the expert on the same episodes:\n"
-          + format_table(table, ceiling))
-    for m in args.methods:
-        if times[m]:
-            print(f"  {PAPER_NAMES.get(m, m)}: train {times[m]['train_s']:.0f} s, eval {times[m]['eval_s']:.0f} s")
-    (out / "table.json").write_text(json.dumps({"data": args.data, "epochs": epochs, "seed": args.seed, "episodes": args.episodes,
-                                                "nfe": NFES, "table": table, "paper": PAPER, "expert": ceiling,
-                                                "steps": steps, "times": times}, indent=2))
-    print(f"written: {out / 'table.json'}")
+    order = [(m, seed) for seed in args.seeds
+             for m in sorted(args.methods, key=lambda m: not m.startswith("rmfp"))]  # the slowest runs first
+
+    def options(m, seed):
+        train = ["--task", "pusht", "--method", m, "--data", args.data, "--seed", seed, *extra]
+        return out / f"{m}-seed{seed}", train, ["--nfe", *NFES, "--episodes", args.episodes], epochs
+
+    def label(m, seed):
+        return m if seed == args.seeds[0] else f"{m}-seed{seed}"
+
+    with results.LoadSampler() as load:
+        start = time.time()
+        if not data.exists():  # once here, not in every parallel run
+            generate(data)
+        runs, times = {}, {}
+        with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
+            futures = {pool.submit(train_and_eval, *options(*job)): job for job in order}
+            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                job = futures[future]
+                runs[job], times[label(*job)] = future.result()
+                print(f"[{i}/{len(order)}] {label(*job)} done ({time.time() - start:.0f} s)", flush=True)
+            summaries = [summarise(runs, args.methods, args.seeds)]
+            if args.episodes_extra:
+                name = f"eval_{args.episodes_extra}"
+                futures = {pool.submit(evaluate_again, options(*job)[0], name, NFES, args.episodes_extra): job
+                           for job in order}
+                again = {}
+                for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                    job = futures[future]
+                    again[job], seconds = future.result()
+                    times[label(*job)][f"{name}_s"] = seconds
+                    print(f"[{i}/{len(order)}] {label(*job)} scored on {args.episodes_extra} episodes "
+                          f"({time.time() - start:.0f} s)", flush=True)
+                summaries.append(summarise(again, args.methods, args.seeds))
+        table, per_seed, _ = summaries[0]
+        ceiling = expert_ceiling(args.episodes)
+        steps = {m: runs[m, args.seeds[0]]["step"] for m in args.methods}
+        seeds = (f"seed {args.seeds[0]}" if len(args.seeds) == 1
+                 else f"the mean over seeds {', '.join(map(str, args.seeds))}")
+        print(f"\nTable II, spherical Push-T, coverage (%) over {args.episodes} episodes, trained on {args.data}, "
+              f"{epochs} epochs per run "
+              f"({', '.join(f'{PAPER_NAMES.get(m, m)} {s} steps' for m, s in steps.items())}), {seeds} "
+              f"({time.time() - start:.0f} s); ours, paper's in brackets; the expert on the same episodes:\n"
+              + format_table(table, ceiling))
+        for (m, seed) in order:
+            t = times[label(m, seed)]
+            if t.get("train_s") is not None:
+                print(f"  {PAPER_NAMES.get(m, m)}" + (f" seed {seed}" if len(args.seeds) > 1 else "")
+                      + f": train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s")
+        second = {}
+        if args.episodes_extra:
+            table_extra, per_seed_extra, errors_extra = summaries[1]
+            print(f"\nThe same runs scored on {args.episodes_extra} episodes: coverage (%) ± the standard error "
+                  "across episodes, paper's in brackets:\n" + format_table(table_extra, None, errors_extra))
+            second = {"extra": {"episodes": args.episodes_extra, "table": table_extra, "se": errors_extra,
+                                **({"table_seeds": per_seed_extra} if len(args.seeds) > 1 else {})}}
+        (out / "table.json").write_text(json.dumps({"data": args.data, "epochs": epochs,
+                                                    **seed_keys(args.seeds, "table", per_seed),
+                                                    "episodes": args.episodes, "nfe": NFES, "table": table,
+                                                    "paper": PAPER, "expert": ceiling, "steps": steps, "times": times,
+                                                    **second}, indent=2))
+        print(f"written: {out / 'table.json'}")
+    example = run_files.example_commands(*options(*order[0]))
+    path = record(args, argv, epochs, runs, summaries, ceiling, example, load)
+    print(f"written: {path}")
 
 
 if __name__ == "__main__":

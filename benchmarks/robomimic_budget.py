@@ -2,18 +2,23 @@
 training steps, for RMF-v and RFM, beside the paper's values (its Tables IV and V, at its full budget).
 
     python -m benchmarks.robomimic_budget --task toolhang|transport [--epochs 3 9 27] [--episodes 10] [--jobs 2]
-        [--methods rmfp-v rfmp] [--nfe 1 10] [--out runs/<task>_budget] [-- extra train.py options]
+        [--methods rmfp-v rfmp] [--nfe 1 10] [--seeds 0] [--out runs/<task>_budget] [--results results]
+        [-- extra train.py options]
 
-Each (method, epochs) pair is one run of train.py on the task's default demonstrations (recorded by the scripted
-expert on first use, envs/experts/robomimic.py), with its own cosine schedule run to the end, then eval.py on the
+Each (method, epochs, seed) is one run of train.py on the task's default demonstrations (recorded by the scripted
+expert on first use, envs/experts/robomimic.py), with its own warm-up and cosine schedule run to the end (a run
+shorter than four warm-ups, 2000 steps at train.py's 500, warms up over a quarter of its steps), then eval.py on the
 evaluation episodes (seeds 100000 + i, 700 steps); finished runs are kept and unfinished ones resume
-(benchmarks/runs.py). Prints the table, writes budget.json and budget.png (success and stages against steps, the
-paper's values as dashed lines) to the output folder.
+(benchmarks/runs.py). Each point is the mean over --seeds. Prints the table, writes budget.json and budget.png
+(success and stages against steps, the paper's values as dashed lines) to the output folder, and the result file
+<task>_budget.json to --results (benchmarks/results.py; the figure to docs/figures/<task>_budget.png, or beside the
+result file when --results is another folder).
 """
 import concurrent.futures
 import dataclasses
 import json
 import pathlib
+import statistics
 import sys
 import time
 
@@ -22,7 +27,8 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 import cli
 from envs import robomimic
 from policy import PAPER_NAMES
-from benchmarks.robomimic_table import NFES, PAPER
+from benchmarks import results as result_files, runs as run_files
+from benchmarks.robomimic_table import EXPERT_CODE, NFES, PAPER, expert_ceiling
 from benchmarks.runs import train_and_eval
 
 
@@ -42,12 +48,14 @@ class Args:
     """steps per evaluation episode (0: the protocol's 700); shorter for tests only"""
     data: str = ""
     """demonstrations, robomimic hdf5; default data/<task>_expert.hdf5, recorded by the expert if missing"""
-    seed: int = 0
-    """seed of every run"""
+    seeds: tuple[int, ...] = (0,)
+    """training seeds: one run per seed, method and budget; each point is the mean over seeds"""
     jobs: int = 1
     """parallel train-and-evaluate processes"""
     out: str = ""
     """folder of the runs, budget.json and budget.png; default runs/<task>_budget"""
+    results: str = run_files.DEFAULT_RESULTS
+    """folder of the result file <task>_budget.json (benchmarks/results.py)"""
 
 
 def plot(path, task, points, paper, nfes):
@@ -82,6 +90,44 @@ def plot(path, task, points, paper, nfes):
     plt.close(fig)
 
 
+def record(args, argv, data, results, example, load, figure):
+    """results/<task>_budget.json: a row per method, budget and NFE ("RMF-v 720 steps"), the success rate and the
+    stages' shares (means over seeds); the paper's values (at its full budget) in paper_full_budget and a note."""
+    rows, stage_names = [], {}
+    for m in args.methods:
+        name = PAPER_NAMES.get(m, m)
+        steps = [results[m, e, args.seeds[0]][0]["step"] for e in sorted(args.epochs)]
+        for e, step in zip(sorted(args.epochs), steps):
+            epochs = f"{e} epoch{'s' * (e != 1)}"
+            label = f"{name} {step} steps" if len(set(steps)) == len(steps) else f"{name} {epochs}, {step} steps"
+            for nfe in args.nfe:
+                evaluations = [next(r for r in results[m, e, s][0]["results"] if r["nfe"] == nfe) for s in args.seeds]
+                stages = {run_files.key_of(stage): [x["stages"].get(stage) for x in evaluations]
+                          for stage in evaluations[0]["stages"]}
+                stage_names.update({run_files.key_of(stage): stage for stage in evaluations[0]["stages"]})
+                rows.append({**run_files.seeded_row(label, nfe, success=[x["success"] for x in evaluations], **stages),
+                             "steps": step, "epochs": e})
+    paper = PAPER.get(args.task, {})
+    shown = [n for n in args.nfe if n in NFES]
+    full = {PAPER_NAMES.get(m, m): [paper[m][NFES.index(n)] for n in shown] for m in args.methods if m in paper}
+    notes = [f"The paper's success at its full budget, NFE {', '.join(map(str, shown))}: "
+             + "; ".join(f"{name} " + ", ".join(f"{{paper_full_budget[{name}][{i}]}}%" for i in range(len(shown)))
+                         for name in full) + "."] if full and shown else []
+    budget = (run_files.budget_of([results[key][0] for key in results], data=data, per="")
+              + "; one run per budget with its own warm-up and cosine decay (a run shorter than four warm-ups warms "
+              f"up over a quarter of its steps); evaluation episodes of at most {args.horizon or 700} steps")
+    ceiling = expert_ceiling(data)
+    return result_files.record(
+        f"{args.task}_budget", rows=rows, episodes=args.episodes,
+        metrics=[result_files.Metric("success", "success %", ".1f"),
+                 *(result_files.Metric(key, f"{stage} %", ".1f") for key, stage in stage_names.items())],
+        commands=[run_files.command_line("robomimic_budget", argv), *example], seeds=args.seeds, budget=budget,
+        code=["envs/robomimic.py", *(EXPERT_CODE if ceiling is not None else []), "benchmarks/runs.py",
+              "benchmarks/robomimic_table.py", "benchmarks/robomimic_budget.py"],
+        timing=load.summary(), figure=figure, notes=notes, results=run_files.results_folder(args.results),
+        extra={"task": args.task, "paper_full_budget": full, "expert_success": ceiling})
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     split = argv.index("--") if "--" in argv else len(argv)
@@ -89,48 +135,68 @@ def main(argv=None):
     if args.task not in robomimic.ROBOSUITE:
         raise SystemExit(f"--task must be one of {', '.join(robomimic.ROBOSUITE)}, got {args.task!r}")
     data = ROOT / (args.data or robomimic.default_data(args.task))
-    start = time.time()
-    if not data.exists():
-        from envs.experts.robomimic import generate
-        generate(args.task, data)
     out = ROOT / (args.out or f"runs/{args.task}_budget")
-    jobs = [(m, e) for e in sorted(args.epochs, reverse=True) for m in args.methods]  # the longest first
+    jobs = [(m, e, seed) for e in sorted(args.epochs, reverse=True) for seed in args.seeds
+            for m in args.methods]  # the longest first
     horizon = ["--horizon", args.horizon] if args.horizon else []
-    results = {}
-    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-        futures = {pool.submit(train_and_eval, out / f"{m}-e{e}-seed{args.seed}",
-                               ["--task", args.task, "--method", m, "--data", data, "--seed", args.seed, *extra],
-                               ["--nfe", *args.nfe, "--episodes", args.episodes, *horizon], e): (m, e)
-               for m, e in jobs}
-        for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-            results[futures[future]] = future.result()
-            print(f"[{i}/{len(jobs)}] {futures[future]} done ({time.time() - start:.0f} s)", flush=True)
-    points = {m: [] for m in args.methods}
-    for m in args.methods:
-        for e in sorted(args.epochs):
-            scores, times = results[m, e]
-            by_nfe = {str(r["nfe"]): r for r in scores["results"]}
-            points[m].append({"epochs": e, "steps": scores["step"], "train_s": times.get("train_s"),
-                              "eval_s": times.get("eval_s"),
-                              "success": {n: by_nfe[n]["success"] for n in by_nfe},
-                              "stages": {n: by_nfe[n]["stages"] for n in by_nfe}})
-    paper = PAPER.get(args.task, {})
-    print(f"\n{args.task}: success (%) over {args.episodes} episodes of {args.horizon or 700} steps per point, seed {args.seed} "
-          f"({time.time() - start:.0f} s); paper's value at its full budget in brackets")
-    for m, rows in points.items():
-        name = PAPER_NAMES.get(m, m)
-        for r in rows:
-            cells = "  ".join(
-                f"NFE {n}: {r['success'][str(n)]:5.1f}"
-                + (f" ({paper[m][NFES.index(n)]:.0f})" if m in paper and n in NFES else "")
-                + "".join(f", {s} {v:.0f}" for s, v in r["stages"][str(n)].items()) for n in args.nfe)
-            times = f"train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s" if r["train_s"] else ""
-            print(f"{name:<7} {r['epochs']:>3} epochs {r['steps']:>6} steps | {cells} | {times}")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "budget.json").write_text(json.dumps({"task": args.task, "episodes": args.episodes, "seed": args.seed,
-                                                 "nfe": list(args.nfe), "points": points, "paper": paper}, indent=2))
-    plot(out / "budget.png", args.task, points, paper, args.nfe)
-    print(f"written: {out / 'budget.json'}, {out / 'budget.png'}")
+    several = len(args.seeds) > 1
+
+    def options(m, e, seed):
+        return (out / f"{m}-e{e}-seed{seed}",
+                ["--task", args.task, "--method", m, "--data", data, "--seed", seed, *extra],
+                ["--nfe", *args.nfe, "--episodes", args.episodes, *horizon], e)
+
+    with result_files.LoadSampler() as load:
+        start = time.time()
+        if not data.exists():
+            from envs.experts.robomimic import generate
+            generate(args.task, data)
+        results = {}
+        with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
+            futures = {pool.submit(train_and_eval, *options(*job)): job for job in jobs}
+            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                job = futures[future]
+                results[job] = future.result()
+                print(f"[{i}/{len(jobs)}] {job if several else job[:2]} done ({time.time() - start:.0f} s)",
+                      flush=True)
+        points = {m: [] for m in args.methods}
+        for m in args.methods:
+            for e in sorted(args.epochs):
+                by_seed = [{str(r["nfe"]): r for r in results[m, e, s][0]["results"]} for s in args.seeds]
+                nfes = list(by_seed[0])
+                scores, times = results[m, e, args.seeds[0]]
+                point = {"epochs": e, "steps": scores["step"], "train_s": times.get("train_s"),
+                         "eval_s": times.get("eval_s"),
+                         "success": {n: statistics.fmean(b[n]["success"] for b in by_seed) for n in nfes},
+                         "stages": {n: {stage: statistics.fmean(b[n]["stages"][stage] for b in by_seed)
+                                        for stage in by_seed[0][n]["stages"]} for n in nfes}}
+                if several:
+                    point["success_seeds"] = {n: [b[n]["success"] for b in by_seed] for n in nfes}
+                points[m].append(point)
+        paper = PAPER.get(args.task, {})
+        seeds = f"seed {args.seeds[0]}" if not several else f"the mean over seeds {', '.join(map(str, args.seeds))}"
+        print(f"\n{args.task}: success (%) over {args.episodes} episodes of {args.horizon or 700} steps per point, "
+              f"{seeds} ({time.time() - start:.0f} s); paper's value at its full budget in brackets")
+        for m, rows in points.items():
+            name = PAPER_NAMES.get(m, m)
+            for r in rows:
+                cells = "  ".join(
+                    f"NFE {n}: {r['success'][str(n)]:5.1f}"
+                    + (f" ({paper[m][NFES.index(n)]:.0f})" if m in paper and n in NFES else "")
+                    + "".join(f", {s} {v:.0f}" for s, v in r["stages"][str(n)].items()) for n in args.nfe)
+                times = f"train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s" if r["train_s"] else ""
+                print(f"{name:<7} {r['epochs']:>3} epochs {r['steps']:>6} steps | {cells} | {times}")
+        out.mkdir(parents=True, exist_ok=True)
+        seed_keys = {"seed": args.seeds[0]} if not several else {"seeds": list(args.seeds)}
+        (out / "budget.json").write_text(json.dumps({"task": args.task, "episodes": args.episodes, **seed_keys,
+                                                     "nfe": list(args.nfe), "points": points, "paper": paper},
+                                                    indent=2))
+        plot(out / "budget.png", args.task, points, paper, args.nfe)
+        print(f"written: {out / 'budget.json'}, {out / 'budget.png'}")
+        figure = run_files.publish_figure(out / "budget.png", f"{args.task}_budget", args.results)
+    example = run_files.example_commands(*options(*jobs[0]))
+    path = record(args, argv, data, results, example, load, figure)
+    print(f"written: {path}")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 and the same table on Lift and Can, which the paper does not report, as the check that the pipeline can learn.
 
     python -m benchmarks.robomimic_table --task transport|toolhang|lift|can [--episodes 50] [--demos N] [--jobs N]
-        [--out runs/<task>_table] [-- extra train.py options]
+        [--seeds 0] [--out runs/<task>_table] [--results results] [-- extra train.py options]
 
 Records the scripted expert's demonstrations if the dataset file is missing (python -m envs.experts.robomimic; --data
 takes robomimic's own hdf5 instead), trains dp, rfmp, rmfp-v and rmfp-x1 on them with train.py (seeded; finished
@@ -10,12 +10,15 @@ runs are kept, unfinished ones resume), evaluates every run with eval.py on the 
 100000 + i, the task's horizon: 400 steps on Lift and Can, 700 on the others) and prints the table beside the paper's numbers, with the expert's success rate on its
 own recording as the ceiling. State observations (the paper's Transport row is from cameras and state; see
 RESULTS.md). Below the table, the share of episodes that reached each stage of the task (envs/robomimic.py STAGES). Runs
-go to --jobs parallel processes of one torch thread each. Writes table.json to the output folder.
+go to --jobs parallel processes of one torch thread each; --seeds trains every method once per seed, and the table
+gives the mean over them. Writes table.json to the output folder, and the result file (benchmarks/results.py:
+table4_toolhang.json, table5_transport.json, lift.json or can.json) to --results.
 """
 import concurrent.futures
 import dataclasses
 import json
 import pathlib
+import statistics
 import sys
 import time
 
@@ -26,6 +29,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 import cli
 from envs import robomimic
 from policy import PAPER_NAMES
+from benchmarks import results as result_files, runs as run_files
 from benchmarks.runs import train_and_eval
 
 NFES = (1, 2, 5, 10)
@@ -36,6 +40,8 @@ PAPER = {  # success rate (%) at NFE 1, 2, 5, 10
                   "rmfp-v": [90.0, 92.0, 92.0, 92.0], "rmfp-x1": [94.0, 90.0, 92.0, 90.0]},  # Table V
 }
 TABLE_NAME = {"toolhang": "Table IV, Robomimic Tool Hang", "transport": "Table V, Robomimic Transport"}
+RESULT_NAME = {"toolhang": "table4_toolhang", "transport": "table5_transport"}  # the others: the task's name
+EXPERT_CODE = ["envs/experts/robomimic.py", "envs/experts/robomimic_pick.py", "envs/experts/robomimic_scripts.py"]
 
 
 @dataclasses.dataclass
@@ -50,8 +56,8 @@ class Args:
     """demonstrations, robomimic hdf5; default data/<task>_expert.hdf5, recorded by the expert if missing"""
     demos: int = 0
     """expert episodes to record when the dataset file is missing (0: the expert's default, envs.experts.robomimic)"""
-    seed: int = 0
-    """seed of every run"""
+    seeds: tuple[int, ...] = (0,)
+    """training seeds: one run per seed and method; the table gives the mean over seeds"""
     epochs: int = 0
     """epochs per run (0: the task's default)"""
     episodes: int = 50
@@ -60,6 +66,8 @@ class Args:
     """steps per evaluation episode (0: the task's horizon); shorter for quick looks only"""
     jobs: int = 1
     """parallel train-and-evaluate processes"""
+    results: str = run_files.DEFAULT_RESULTS
+    """folder of the result file (benchmarks/results.py)"""
 
 
 def expert_ceiling(data):
@@ -92,6 +100,37 @@ def format_stages(table_stages):
     return "\n".join(["Stages reached (% of episodes) at NFE " + ", ".join(map(str, NFES)) + ":", *lines]) if lines else ""
 
 
+def record(args, argv, data, runs, ceiling, example, load):
+    """results/<table>.json: a row per method and NFE, the success rate and the share of episodes that reached each
+    of the task's stages (means over seeds)."""
+    paper_table = PAPER.get(args.task, {})
+    rows, paper, stage_names = [], [], {}
+    for method in args.methods:
+        name = PAPER_NAMES.get(method, method)
+        for i, nfe in enumerate(NFES):
+            evaluations = [runs[method, seed]["results"][i] for seed in args.seeds]
+            stages = {run_files.key_of(stage): [e.get("stages", {}).get(stage) for e in evaluations]
+                      for stage in evaluations[0].get("stages", {})}
+            stage_names.update({run_files.key_of(stage): stage for stage in evaluations[0].get("stages", {})})
+            rows.append(run_files.seeded_row(name, nfe, success=[e["success"] for e in evaluations], **stages))
+            if method in paper_table:
+                paper.append({"method": name, "nfe": nfe, "success": paper_table[method][i]})
+    metrics = [result_files.Metric("success", "success %", ".1f"),
+               *(result_files.Metric(key, f"{stage} %", ".1f") for key, stage in stage_names.items())]
+    horizon = args.horizon or robomimic.ROBOSUITE[args.task]["horizon"]
+    budget = (run_files.budget_of([runs[key] for key in runs], data=data)
+              + f"; state observations; evaluation episodes of at most {horizon} steps")
+    notes = (["The scripted expert succeeded in {expert_success:.0f}% of its recording's episodes."]
+             if ceiling is not None else [])
+    return result_files.record(
+        RESULT_NAME.get(args.task, args.task), rows=rows, paper=paper, metrics=metrics, episodes=args.episodes,
+        commands=[run_files.command_line("robomimic_table", argv), *example], seeds=args.seeds, budget=budget,
+        code=["envs/robomimic.py", *(EXPERT_CODE if ceiling is not None else []), "benchmarks/runs.py",
+              "benchmarks/robomimic_table.py"],
+        timing=load.summary(), notes=notes, results=run_files.results_folder(args.results),
+        extra={"task": args.task, "expert_success": ceiling, "horizon": horizon})
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     split = argv.index("--") if "--" in argv else len(argv)
@@ -100,44 +139,63 @@ def main(argv=None):
         raise SystemExit(f"--task must be one of {', '.join(robomimic.ROBOSUITE)}, got {args.task!r}")
     epochs = args.epochs or robomimic.EPOCHS
     data = ROOT / (args.data or robomimic.default_data(args.task))
-    start = time.time()
-    if not data.exists():
-        from envs.experts.robomimic import generate
-        generate(args.task, data, episodes=args.demos or None)
     out = ROOT / (args.out or f"runs/{args.task}_table")
-    order = sorted(args.methods, key=lambda m: not m.startswith("rmfp"))  # the slowest runs first
-    runs, times = {}, {}
-    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-        futures = {pool.submit(train_and_eval, out / f"{m}-seed{args.seed}",
-                               ["--task", args.task, "--method", m, "--data", data, "--seed", args.seed, *extra],
-                               ["--nfe", *NFES, "--episodes", args.episodes,
-                                *(["--horizon", args.horizon] if args.horizon else [])], epochs): m
-                   for m in order}
-        for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-            method = futures[future]
-            runs[method], times[method] = future.result()
-            print(f"[{i}/{len(order)}] {method} done ({time.time() - start:.0f} s)", flush=True)
-    table = {m: [r["success"] for r in runs[m]["results"]] for m in args.methods}
-    stages = {m: {name: [r["stages"][name] for r in runs[m]["results"]] for name in runs[m]["results"][0]["stages"]}
-              for m in args.methods if "stages" in runs[m]["results"][0]}
-    ceiling = expert_ceiling(data)
-    steps = {m: runs[m]["step"] for m in args.methods}
-    horizon = args.horizon or robomimic.ROBOSUITE[args.task]["horizon"]
-    budgets = ", ".join(f"{PAPER_NAMES.get(m, m)} {s} steps" for m, s in steps.items())
-    print(f"\n{TABLE_NAME.get(args.task, args.task.capitalize())}, state observations, success rate (%) over {args.episodes} episodes of at most "
-          f"{horizon} steps, {epochs} epochs per run ({budgets}), seed {args.seed} ({time.time() - start:.0f} s); "
-          "ours, paper's in brackets" + ("; the expert on its recording:" if ceiling is not None else ":") + "\n"
-          + format_table(args.task, table, ceiling))
-    if stages:
-        print(format_stages(stages))
-    for m in args.methods:
-        if times[m]:
-            print(f"  {PAPER_NAMES.get(m, m)}: train {times[m]['train_s']:.0f} s, eval {times[m]['eval_s']:.0f} s")
-    (out / "table.json").write_text(json.dumps({"task": args.task, "epochs": epochs, "seed": args.seed,
-                                                "episodes": args.episodes, "horizon": horizon, "nfe": NFES,
-                                                "table": table, "stages": stages, "paper": PAPER.get(args.task), "expert": ceiling,
-                                                "steps": steps, "times": times}, indent=2))
-    print(f"written: {out / 'table.json'}")
+    order = [(m, seed) for seed in args.seeds
+             for m in sorted(args.methods, key=lambda m: not m.startswith("rmfp"))]  # the slowest runs first
+    several = len(args.seeds) > 1
+
+    def options(m, seed):
+        return (out / f"{m}-seed{seed}", ["--task", args.task, "--method", m, "--data", data, "--seed", seed, *extra],
+                ["--nfe", *NFES, "--episodes", args.episodes, *(["--horizon", args.horizon] if args.horizon else [])],
+                epochs)
+
+    def named(m, seed):  # table.json's times: a method's run by its name, its other seeds' by name and seed
+        return m if seed == args.seeds[0] else f"{m}-seed{seed}"
+
+    with result_files.LoadSampler() as load:
+        start = time.time()
+        if not data.exists():
+            from envs.experts.robomimic import generate
+            generate(args.task, data, episodes=args.demos or None)
+        runs, times = {}, {}
+        with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
+            futures = {pool.submit(train_and_eval, *options(*job)): job for job in order}
+            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                job = futures[future]
+                runs[job], times[named(*job)] = future.result()
+                print(f"[{i}/{len(order)}] {named(*job)} done ({time.time() - start:.0f} s)", flush=True)
+        per_seed = {m: [[r["success"] for r in runs[m, s]["results"]] for s in args.seeds] for m in args.methods}
+        table = {m: [statistics.fmean(c) for c in zip(*per_seed[m])] for m in args.methods}
+        stages = {m: {name: [statistics.fmean(runs[m, s]["results"][i]["stages"][name] for s in args.seeds)
+                             for i in range(len(NFES))]
+                      for name in runs[m, args.seeds[0]]["results"][0]["stages"]}
+                  for m in args.methods if all("stages" in runs[m, s]["results"][0] for s in args.seeds)}
+        ceiling = expert_ceiling(data)
+        steps = {m: runs[m, args.seeds[0]]["step"] for m in args.methods}
+        horizon = args.horizon or robomimic.ROBOSUITE[args.task]["horizon"]
+        budgets = ", ".join(f"{PAPER_NAMES.get(m, m)} {s} steps" for m, s in steps.items())
+        seeds = f"seed {args.seeds[0]}" if not several else f"the mean over seeds {', '.join(map(str, args.seeds))}"
+        print(f"\n{TABLE_NAME.get(args.task, args.task.capitalize())}, state observations, success rate (%) over "
+              f"{args.episodes} episodes of at most {horizon} steps, {epochs} epochs per run ({budgets}), {seeds} "
+              f"({time.time() - start:.0f} s); ours, paper's in brackets"
+              + ("; the expert on its recording:" if ceiling is not None else ":") + "\n"
+              + format_table(args.task, table, ceiling))
+        if stages:
+            print(format_stages(stages))
+        for m, seed in order:
+            t = times[named(m, seed)]
+            if t:
+                print(f"  {PAPER_NAMES.get(m, m)}" + (f" seed {seed}" if several else "")
+                      + f": train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s")
+        seed_keys = {"seed": args.seeds[0]} if not several else {"seeds": list(args.seeds), "table_seeds": per_seed}
+        (out / "table.json").write_text(json.dumps({"task": args.task, "epochs": epochs, **seed_keys,
+                                                    "episodes": args.episodes, "horizon": horizon, "nfe": NFES,
+                                                    "table": table, "stages": stages, "paper": PAPER.get(args.task),
+                                                    "expert": ceiling, "steps": steps, "times": times}, indent=2))
+        print(f"written: {out / 'table.json'}")
+    example = run_files.example_commands(*options(*order[0]))
+    path = record(args, argv, data, runs, ceiling, example, load)
+    print(f"written: {path}")
 
 
 if __name__ == "__main__":

@@ -1,22 +1,24 @@
 """Wall time of one training step of every method at the same batch and network, with the ratio to RFMP.
 
-    python -m benchmarks.train_step [--batch-size 64] [--repeats 30] [--threads 0] [--device cuda]
+    python -m benchmarks.train_step [--batch-size 64] [--repeats 30] [--threads 0] [--device cuda] [--results results]
 
 One step is what train.py does per batch: draw the randomness, encode, the method's loss (RMFP: the
 lean form of Algorithm 1, whose line-by-line form is the oracle of tests/test_rmfp.py), backward, AdamW step. LASA's data shapes and
 train.py's default network; medians over --repeats steps after a warm-up, all in one run, the
 methods taking turns step by step so that drift of the machine hits all alike. With --device cuda the
 step runs on the GPU (its randomness drawn on the CPU and moved, as train.py does) and ends with
-torch.cuda.synchronize(), so that its time is the GPU's work, not only its launch.
+torch.cuda.synchronize(), so that its time is the GPU's work, not only its launch. Writes the result file
+train_step.json to --results (benchmarks/results.py).
 """
 import dataclasses
 import statistics
+import sys
 import time
 
 import torch
 
-
 import cli
+from benchmarks import results, runs as run_files
 from manifolds import Power, Sphere
 from priors import make_prior
 from policy import METHODS, PAPER_NAMES, build_net, make_method
@@ -33,6 +35,8 @@ class Args:
     """torch CPU threads (0: torch's default)"""
     device: str = "cpu"
     """where the step runs: cpu, or cuda"""
+    results: str = run_files.DEFAULT_RESULTS
+    """folder of the result file train_step.json (benchmarks/results.py)"""
 
 
 def make_step(name, args, horizon=16):
@@ -76,6 +80,7 @@ def medians_ms(steps, repeats, warmup=5):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = cli.parse(Args, argv, description=__doc__)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -86,11 +91,23 @@ def main(argv=None):
     where = torch.cuda.get_device_name() if args.device == "cuda" else f"{torch.get_num_threads()} threads"
     print(f"torch {torch.__version__}, {where}; batch {args.batch_size}, "
           f"UNet widths {NetArgs().down_dims}; median of {args.repeats} steps")
-    steps = {PAPER_NAMES[name]: make_step(name, args) for name in METHODS}
-    ms = medians_ms(steps, args.repeats)
+    with results.LoadSampler() as load:
+        steps = {PAPER_NAMES[name]: make_step(name, args) for name in METHODS}
+        ms = medians_ms(steps, args.repeats)
     print(f"{'method':<14}| {'ms / step':>9} | vs RFM")
     for label, t in ms.items():
         print(f"{label:<14}| {t:9.1f} | {t / ms[PAPER_NAMES['rfmp']]:.2f}x")
+    rows = [{"method": label, "nfe": None, "ms": t, "vs_rfm": t / ms[PAPER_NAMES["rfmp"]]} for label, t in ms.items()]
+    budget = (f"batch {args.batch_size}, LASA's shapes (chunks of 16 points on S^2, 2 observations of 3 numbers), "
+              f"train.py's default UNet widths {NetArgs().down_dims}; median of {args.repeats} steps after 5 warm-up "
+              f"steps ({where}, on {args.device})")
+    path = results.record(
+        "train_step", rows=rows, metrics=[results.Metric("ms", "ms / step", ".1f"),
+                                          results.Metric("vs_rfm", "over RFM's", ".2f")],
+        commands=[run_files.command_line("train_step", argv)], seeds=[0], budget=budget,
+        code=["benchmarks/train_step.py"], timing=load.summary(), results=run_files.results_folder(args.results),
+        extra={"device": where})
+    print(f"written: {path}")
 
 
 if __name__ == "__main__":

@@ -182,18 +182,28 @@ def test_command_line_comes_from_the_dataclasses():
 
 
 def test_lasa_table_benchmark_runs_end_to_end(tmp_path):
-    out = tmp_path / "table"
-    result = run("-m", "benchmarks.lasa_table", "--out", str(out), "--shapes", "CShape", "--methods", "rfmp", "rmfp-v",
-                 "--epochs", "1", "--jobs", "2", "--", *LASA[4:], "--max-steps", "3")
+    out, results = tmp_path / "table", tmp_path / "results"
+    options = ["--out", str(out), "--results", str(results), "--shapes", "CShape", "--methods", "rfmp", "rmfp-v",
+               "--epochs", "1"]
+    result = run("-m", "benchmarks.lasa_table", *options, "--jobs", "2", "--", *LASA[4:], "--max-steps", "3")
     assert "Table I" in result.stdout and "RMF-v" in result.stdout and "(0.033)" in result.stdout
     table = json.loads((out / "table.json").read_text())
     assert set(table["table"]) == {"rfmp", "rmfp-v"} and len(table["table"]["rfmp"]) == 4
     assert (out / "nfe_sweep.png").read_bytes()[:4] == b"\x89PNG"
+    # the result file: a row per method and NFE beside the paper's, the command, and the figure beside it
+    record = json.loads((results / "table1_lasa.json").read_text())
+    rows = [(r["method"], r["nfe"]) for r in record["rows"]]
+    assert rows == [(m, n) for m in ("RFM", "RMF-v") for n in (1, 2, 5, 10)]
+    first = record["rows"][0]
+    assert first["dtw"] == table["table"]["rfmp"][0][0] and first["dtw_seeds"] == [first["dtw"]]
+    assert {"method": "RMF-v", "nfe": 1, "dtw": 0.033, "jerk": 317} in record["paper"] and record["seeds"] == [0]
+    assert record["commands"][0].startswith("python -m benchmarks.lasa_table --out ")
+    assert "envs/lasa.py" in record["code"]
+    assert (results / "table1_lasa.png").read_bytes()[:4] == b"\x89PNG" and record["figure"].endswith("table1_lasa.png")
     # a second call keeps the finished runs instead of training them again
     ckpt = out / "CShape-rfmp-seed0" / "ckpt"
     written = ckpt.stat().st_mtime_ns
-    again = run("-m", "benchmarks.lasa_table", "--out", str(out), "--shapes", "CShape", "--methods", "rfmp", "rmfp-v",
-                "--epochs", "1", "--", *LASA[4:], "--max-steps", "3")
+    again = run("-m", "benchmarks.lasa_table", *options, "--", *LASA[4:], "--max-steps", "3")
     rows = [text.split("Table I")[1].splitlines()[1:] for text in (result.stdout, again.stdout)]
     assert rows[0] == rows[1] and ckpt.stat().st_mtime_ns == written
 
