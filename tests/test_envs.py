@@ -2,7 +2,6 @@
 import graph of envs/ (no circles, no sys.path edits anywhere in the project)."""
 import ast
 import importlib.util
-import pathlib
 
 import numpy as np
 import pytest
@@ -75,17 +74,20 @@ def test_nfe_table_layout():
     assert one.splitlines() == ["Method    | NFE 2   ", "RFM       | 41.2    "]
 
 
-def test_every_task_answers_the_same_interface():
-    for name in envs.TASK_NAMES:
-        module = f"envs.{envs.MODULES[name]}"
-        try:
-            task = envs.load(name)
-        except ImportError as missing:  # an optional simulator (the kitchen or robomimic extra)
-            pytest.skip(f"{module} needs {missing.name}")
-        assert isinstance(task, envs.Task) and task.name == name
-        assert callable(task.windows) and callable(task.evaluate) and callable(task.table)
-        assert task.obs_kinds and task.epochs > 0 and task.Ta <= task.Tp
-        assert task.expert == "" or importlib.util.find_spec(task.expert) is not None
+@pytest.mark.parametrize("name", envs.TASK_NAMES)
+def test_every_task_answers_the_same_interface(name):
+    """Each task on its own: a missing simulator skips only the tasks of its extra (envs.EXTRAS), and a task
+    without an extra (LASA, the YAM arm) must load."""
+    try:
+        task = envs.load(name)
+    except ModuleNotFoundError as missing:
+        if name not in envs.EXTRAS or f'pip install -e ".[{envs.EXTRAS[name]}]"' not in str(missing):
+            raise
+        pytest.skip(f"--task {name} needs the {envs.EXTRAS[name]} extra ({missing.name} is missing)")
+    assert isinstance(task, envs.Task) and task.name == name
+    assert callable(task.windows) and callable(task.evaluate) and callable(task.table)
+    assert task.obs_kinds and task.epochs > 0 and task.Ta <= task.Tp
+    assert task.expert == "" or importlib.util.find_spec(task.expert) is not None
 
 
 def imports_of(path):
@@ -109,9 +111,36 @@ def test_envs_import_no_circle():
     assert not [m for m in graph if reaches(m, m)], graph
 
 
+def edits_sys_path(source):
+    """Whether Python source changes the module search path: sys.path assigned, deleted, its items set or its
+    list methods that change it called, `from sys import path`, a name bound to sys.path, or site.addsitedir."""
+    def is_path(node):
+        return (isinstance(node, ast.Attribute) and node.attr == "path" and isinstance(node.value, ast.Name)
+                and node.value.id == "sys")
+    for node in ast.walk(ast.parse(source)):
+        targets = {ast.Assign: lambda n: n.targets, ast.AugAssign: lambda n: [n.target],
+                   ast.AnnAssign: lambda n: [n.target], ast.Delete: lambda n: n.targets}.get(type(node), lambda n: [])
+        if any(is_path(t) or isinstance(t, ast.Subscript) and is_path(t.value) for t in targets(node)):
+            return True
+        if isinstance(node, ast.Assign) and is_path(node.value):  # an alias, then edited under another name
+            return True
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and (
+                is_path(node.func.value) and node.func.attr in ("insert", "append", "extend", "remove", "pop",
+                                                                "clear", "reverse", "sort", "__setitem__")
+                or node.func.attr == "addsitedir"):
+            return True
+        if isinstance(node, ast.ImportFrom) and node.module == "sys" and any(a.name == "path" for a in node.names):
+            return True
+    return False
+
+
 def test_no_file_edits_sys_path():
+    for edit in ("sys.path.insert(0, 'x')", "sys.path.append(str(ROOT))", "sys.path[:0] = ['x']", "sys.path = []",
+                 "sys.path += ['x']", "from sys import path", "p = sys.path", "site.addsitedir('x')"):
+        assert edits_sys_path(f"import sys\n{edit}\n"), edit
+    assert not edits_sys_path("import sys\nprint([p for p in sys.path if p])\n")  # reading it is no edit
     files = [p for p in ROOT.rglob("*.py") if ".venv" not in p.parts and "build" not in p.parts]
-    edits = [str(p.relative_to(ROOT)) for p in files if "sys.path" in p.read_text() and p != pathlib.Path(__file__)]
+    edits = [str(p.relative_to(ROOT)) for p in files if edits_sys_path(p.read_text())]
     assert not edits, f"run scripts as python -m package.module instead: {edits}"
 
 

@@ -12,7 +12,7 @@ import pytest
 import envs
 import policy
 from envs import kitchen
-from envs.kitchen_control import REST, PoseController, quat_conjugate, quat_multiply, rotvec
+from envs.kitchen_control import REST, quat_conjugate, quat_multiply, rotvec
 from envs.experts.kitchen import about_axis, expert_episode, generate
 from conftest import TINY, run
 
@@ -209,18 +209,44 @@ def test_expert_styles_change_the_subtask_order():
     assert len(orders) > 1
 
 
-def test_evaluate_runs_the_episodes_in_lock_step():
-    shapes, c = [], PoseController(kitchen.KitchenPoseEnv().model)
+def test_evaluate_counts_each_episodes_subtasks_from_what_its_actions_did():
+    """Two episodes from the evaluation's seeds driven by known plans: the expert's actions replayed (its four
+    subtasks: a success), and the expert's actions of the other seed until its first subtask is done, then that pose
+    held (one subtask, no success). The policy checks each row's observations against the plan's own run at that step
+    and answers with the plan's next poses; the scores must be what those runs did."""
+    env = kitchen.KitchenPoseEnv()
+    seeds = [kitchen.EVAL_SEED + i for i in range(2)]
+    experts = [expert_episode(seed, env=env)[1] for seed in seeds]  # about 220 steps each, a second
 
-    def hold(obs):  # command the pose the arm is in: nothing is done, so no subtask is completed
-        shapes.append(obs.shape)
-        poses = [c.forward(o[-1, :9]) for o in obs]
-        action = kitchen.to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]), obs[:, -1, 7:9])
-        return np.repeat(action[:, None], kitchen.Tp, 1)
+    def play(seed, actions, first_subtask_only=False):  # the plan over the whole episode, what it observes and does
+        obs, _ = env.reset(seed=seed)
+        seen, plan = [], []
+        for k in range(kitchen.EVAL_STEPS):
+            plan.append(actions[min(k, len(actions) - 1)])  # past the expert's end: its last pose, held
+            seen.append(obs)
+            obs, *_ = env.step(plan[-1])
+            if first_subtask_only and env.completed:
+                actions, first_subtask_only = np.array(plan), False  # this step's pose from now on
+        return np.array(seen), np.array(plan), list(env.completed)
+    (seen0, plan0, done0), (seen1, plan1, done1) = play(seeds[0], experts[0]), play(seeds[1], experts[1], True)
+    assert len(done0) >= kitchen.SUCCESS_SUBTASKS and len(done1) == 1
+    asked = []
 
-    scores = kitchen.evaluate(hold, envs.load("kitchen").options(episodes=2))
-    assert scores["per_episode"] == [0, 0] and scores["success"] == 0.0 and scores["subtasks"] == 0.0
-    assert shapes[0] == (2, 2, 30) and len(shapes) == 280 // 8
+    def replay(obs):
+        k = kitchen.Ta * len(asked)
+        asked.append(obs.shape)
+        chunk = []
+        for stack, seen, plan in zip(obs, (seen0, seen1), (plan0, plan1), strict=True):
+            np.testing.assert_array_equal(stack[-1], seen[k])
+            np.testing.assert_array_equal(stack[0], seen[max(k - 1, 0)])  # the step before, or the first again
+            part = plan[k:k + kitchen.Tp]
+            chunk.append(np.concatenate([part, np.repeat(part[-1:], kitchen.Tp - len(part), 0)]))
+        return np.array(chunk)
+
+    scores = kitchen.evaluate(replay, envs.load("kitchen").options(episodes=2))
+    assert scores == {"success": 50.0, "subtasks": (len(done0) + 1) / 2, "per_episode": [len(done0), 1],
+                      "completed": [done0, done1]}
+    assert asked == [(2, 2, 30)] * (kitchen.EVAL_STEPS // kitchen.Ta)  # in lock step, 280 steps each
 
 
 def test_train_then_eval_on_kitchen(tmp_path, demos):
@@ -237,24 +263,60 @@ def test_train_then_eval_on_kitchen(tmp_path, demos):
     assert results[0]["success"] == 100.0 * (results[0]["per_episode"][0] >= 4)
 
 
-def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos):
-    out = run("-m", "benchmarks.kitchen_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
-              "--data", str(demos[0]), "--epochs", "1", "--episodes", "1", "--expert-episodes", "0", "--nfe", "1",
-              "--", *TINY, "--max-steps", "2").stdout
-    assert "Table III" in out and "RFM-hemi" in out and "(20.6)" in out and "Expert" in out
-    table = json.loads((tmp_path / "table" / "table.json").read_text())
-    assert set(table["table"]) == {"rfmp-hemi"} and len(table["table"]["rfmp-hemi"]) == 1
-    assert table["steps"] == {"rfmp-hemi": 2}
+def table_row(out, name):
+    """Our success rates and the mean subtasks in a printed Table III row (the paper's, in brackets, left out)."""
+    (line,) = [line for line in out.splitlines() if line.startswith(f"{name} ")]
+    *cells, subtasks = line.split("|")[1:]
+    return [float(c.split()[0]) for c in cells], [float(v) for v in subtasks.split()]
+
+
+def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos, capsys):
+    """Its table holds the run's scores, those eval.py wrote to the run folder: at this budget they are 0, so the
+    run's eval.json is then rewritten with others and the table asked again (the run is kept): it must show them."""
+    from benchmarks import kitchen_table
+
+    def command(*nfe):
+        return ["--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi", "--data", str(demos[0]),
+                "--epochs", "1", "--episodes", "1", "--expert-episodes", "0", "--nfe", *nfe,
+                "--results", str(tmp_path / "results"), "--", *TINY, "--max-steps", "2"]
+    folder = tmp_path / "table" / "rfmp-hemi-seed0"
+
+    def check(out, nfes):  # the table, its printed row and the run's scores agree, the scores with their episodes
+        table = json.loads((tmp_path / "table" / "table.json").read_text())
+        scores = json.loads((folder / "eval.json").read_text())
+        results = scores["results"]
+        assert [r["nfe"] for r in results] == nfes
+        assert table["steps"] == {"rfmp-hemi": scores["step"]} == {"rfmp-hemi": 2}
+        for r in results:
+            counts = np.array(r["per_episode"])
+            assert len(counts) == 1 and r["success"] == 100 * np.mean(counts >= kitchen.SUCCESS_SUBTASKS)
+            assert r["subtasks"] == counts.mean()
+        assert table["table"] == {"rfmp-hemi": [r["success"] for r in results]}
+        assert table["subtasks"] == {"rfmp-hemi": [r["subtasks"] for r in results]}
+        assert table_row(out, "RFM-hemi") == (table["table"]["rfmp-hemi"], table["subtasks"]["rfmp-hemi"])
+        rows = json.loads((tmp_path / "results" / "table3_kitchen.json").read_text())["rows"]  # RESULTS.md's
+        assert [(r["method"], r["nfe"], r["success"], r["subtasks"]) for r in rows] == [
+            ("RFM-hemi", r["nfe"], r["success"], r["subtasks"]) for r in results]
+        return table
+
+    out = run("-m", "benchmarks.kitchen_table", *command("1")).stdout
+    assert "Table III" in out and "(20.6)" in out and "Expert" in out  # the paper's RFM-hemi at NFE 1 beside ours
+    check(out, [1])
     assert (tmp_path / "table" / "nfe_sweep.png").read_bytes()[:4] == b"\x89PNG"
     # asked for another NFE, the trained run is evaluated again, not retrained
-    ckpt = tmp_path / "table" / "rfmp-hemi-seed0" / "ckpt" / "model.safetensors"
+    ckpt = folder / "ckpt" / "model.safetensors"
     written = ckpt.stat().st_mtime_ns
-    run("-m", "benchmarks.kitchen_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
-        "--data", str(demos[0]), "--epochs", "1", "--episodes", "1", "--expert-episodes", "0", "--nfe", "1", "2",
-        "--", *TINY, "--max-steps", "2")
-    table = json.loads((tmp_path / "table" / "table.json").read_text())
-    assert len(table["table"]["rfmp-hemi"]) == 2 and ckpt.stat().st_mtime_ns == written
+    table = check(run("-m", "benchmarks.kitchen_table", *command("1", "2")).stdout, [1, 2])
+    assert ckpt.stat().st_mtime_ns == written
     assert table["times"]["rfmp-hemi"]["eval_options"] == ["--nfe", "1", "2", "--episodes", "1"]
+    # other scores in the kept run: the table shows them
+    record = json.loads((folder / "eval.json").read_text())
+    for result, counts in zip(record["results"], ([5], [2])):
+        result.update(per_episode=counts, success=100.0 * (counts[0] >= 4), subtasks=float(counts[0]))
+    (folder / "eval.json").write_text(json.dumps(record))
+    kitchen_table.main(command("1", "2"))  # in this process: neither trained nor evaluated again
+    table = check(capsys.readouterr().out, [1, 2])
+    assert table["table"]["rfmp-hemi"] == [100.0, 0.0] and table["subtasks"]["rfmp-hemi"] == [5.0, 2.0]
 
 
 def test_eval_picks_the_newest_checkpoint_of_the_task(tmp_path, monkeypatch):

@@ -245,24 +245,57 @@ def test_train_then_eval_on_pusht(tmp_path, demos):
     assert (tmp_path / "eval.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "eval.gif").read_bytes()[:3] == b"GIF"
 
 
+def printed_rows(out, name):
+    """The numbers after the first | of each printed row of a method."""
+    return [[float(c.split()[0]) for c in line.split("|")[1:]] for line in out.splitlines()
+            if line.startswith(f"{name} ")]
+
+
 def test_pusht_table_and_budget_benchmarks_run_end_to_end(tmp_path, demos):
-    out = run("-m", "benchmarks.pusht_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--data", str(demos),
-              "--epochs", "1", "--episodes", "2", "--jobs", "1", "--", *TINY, "--max-steps", "2").stdout
-    assert "Table II" in out and "RFM " in out and "(67.9)" in out and "(84.7)" in out and "Expert" in out
+    """The table's cells are the coverage scores eval.py wrote for its run, which eval.py computes again from the
+    run folder; the budget curve's point at the table's budget is that run's, the other its own run's."""
+    import eval as evaluation
+
+    out = run("-m", "benchmarks.pusht_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--data",
+              str(demos), "--epochs", "1", "--episodes", "2", "--jobs", "1", "--results", str(tmp_path / "results"),
+              "--", *TINY, "--max-steps", "2").stdout
+    assert "Table II" in out and "(67.9)" in out and "(84.7)" in out and "Expert" in out  # the paper's RFM row beside
     table = json.loads((tmp_path / "table" / "table.json").read_text())
-    assert set(table["table"]) == {"rfmp"} and len(table["table"]["rfmp"]) == 4
-    assert table["expert"] > 90 and table["steps"] == {"rfmp": 2}
+    folder = tmp_path / "table" / "rfmp-seed0"
+    scores = json.loads((folder / "eval.json").read_text())
+    results = scores["results"]
+    assert [r["nfe"] for r in results] == [1, 2, 5, 10] and table["steps"] == {"rfmp": scores["step"]} == {"rfmp": 2}
+    for r in results:  # each score the mean of its episodes' best rewards, each in [0, 1]
+        assert len(r["per_episode"]) == 2 and all(0 <= s <= 1 for s in r["per_episode"])
+        assert r["coverage"] == pytest.approx(100 * np.mean(r["per_episode"]))
+    assert table["table"] == {"rfmp": [r["coverage"] for r in results]} and min(table["table"]["rfmp"]) > 0
+    assert printed_rows(out, "RFM") == [[round(c, 1) for c in table["table"]["rfmp"]]]
+    rows = json.loads((tmp_path / "results" / "table2_pusht.json").read_text())["rows"]  # what RESULTS.md renders
+    assert [(r["method"], r["nfe"], r["coverage"]) for r in rows] == [("RFM", r["nfe"], r["coverage"])
+                                                                      for r in results]
+    again = evaluation.main(["--ckpt", str(folder), "--nfe", "1", "--episodes", "2", "--threads", "1",
+                             "--json", str(tmp_path / "again.json"), "--figure", str(tmp_path / "again.png")])
+    assert again[0]["coverage"] == table["table"]["rfmp"][0] and again[0]["per_episode"] == results[0]["per_episode"]
+    assert table["expert"] > 90
     # the budget curve: the table's run at its budget is reused (not evaluated again), another budget is trained
-    kept = (tmp_path / "table" / "rfmp-seed0" / "eval.json").stat().st_mtime_ns
+    kept = (folder / "eval.json").stat().st_mtime_ns
     out = run("-m", "benchmarks.pusht_budget", "--out", str(tmp_path / "budget"), "--table", str(tmp_path / "table"),
-              "--methods", "rfmp", "--epochs", "1", "2", "--data", str(demos), "--episodes", "2", "--jobs", "1", "--",
-              *TINY, "--max-steps", "2").stdout
-    assert "RFM" in out and "67.9" in out  # the paper's RFM row beside
-    assert (tmp_path / "table" / "rfmp-seed0" / "eval.json").stat().st_mtime_ns == kept
+              "--methods", "rfmp", "--epochs", "1", "2", "--data", str(demos), "--episodes", "2", "--jobs", "1",
+              "--results", str(tmp_path / "results"), "--", *TINY, "--max-steps", "2").stdout
+    assert (folder / "eval.json").stat().st_mtime_ns == kept
     assert [p.name for p in (tmp_path / "budget").iterdir() if p.is_dir()] == ["rfmp-e2-seed0"]
+    other = json.loads((tmp_path / "budget" / "rfmp-e2-seed0" / "eval.json").read_text())
     budget = json.loads((tmp_path / "budget" / "budget.json").read_text())
     assert [r["epochs"] for r in budget["results"]["rfmp"]] == [1, 2]
-    assert all(len(r["coverage"]) == 4 for r in budget["results"]["rfmp"])
+    assert [r["steps"] for r in budget["results"]["rfmp"]] == [scores["step"], other["step"]]
+    assert [r["coverage"] for r in budget["results"]["rfmp"]] == [table["table"]["rfmp"],
+                                                                   [r["coverage"] for r in other["results"]]]
+    printed = [row[:4] for row in printed_rows(out, "RFM")]  # our two rows; the paper's follows as "  paper"
+    assert printed == [[round(c, 1) for c in r["coverage"]] for r in budget["results"]["rfmp"]]
+    rows = json.loads((tmp_path / "results" / "pusht_budget.json").read_text())["rows"]
+    assert [(r["epochs"], r["nfe"], r["coverage"]) for r in rows] == [
+        (r["epochs"], nfe, c) for r in budget["results"]["rfmp"] for nfe, c in zip((1, 2, 5, 10), r["coverage"])]
+    assert "67.9" in out  # the paper's RFM row beside
     assert (tmp_path / "budget" / "budget.png").read_bytes()[:4] == b"\x89PNG"
 
 

@@ -366,37 +366,132 @@ def test_arm_takes_a_full_rotation_target_and_keeps_its_yaw_targets():
     assert action[6] == 1.0
 
 
-def test_evaluate_runs_the_episodes_in_lock_step():
-    shapes = []
+def test_evaluate_scores_each_episode_by_what_its_actions_did_and_runs_them_in_lock_step():
+    """Three Lift episodes from the evaluation's seeds, each driven by a known plan: the expert's recorded actions
+    replayed (it lifts the cube: success, ended at its first successful step), the same with the gripper held open
+    (nothing grasped), and the expert's actions up to its grasp, then held there with the gripper closed, then opened
+    (grasped for a while, never lifted: a stage counts if reached at any step). The policy finds each row's
+    episode by its observation, which must be the one the plan's own run saw at that step, and answers with the
+    plan's next actions; batch 2: the third episode runs alone."""
+    from envs.experts.robomimic import expert_episode
 
-    def still(obs):  # hold every arm where it is, gripper open
-        shapes.append(obs.shape)
-        chunk = np.zeros((len(obs), robomimic.Tp, 7))
-        chunk[..., 6] = -1
+    env = robomimic.RobomimicEnv("lift")
+    seeds = [robomimic.EVAL_SEED + i for i in range(3)]
+    demos = [expert_episode("lift", seed, env=env)[0] for seed in seeds]  # about 50 steps each, a second
+    succeeded = int(np.argmax(demos[0]["dones"])) + 1  # the step of the expert's first success, counted from 1
+    horizon = robomimic.Ta * (succeeded // robomimic.Ta + 2)  # a chunk or two past it
+
+    def padded(actions, last):
+        return np.concatenate([actions[:horizon], np.tile(last, (max(0, horizon - len(actions)), 1))])
+    opened = demos[1]["actions"].copy()
+    opened[:, 6] = -1
+    grasped = int(np.argmax(demos[2]["actions"][:, 6] > 0)) + 10  # the script closes the gripper for 10 steps
+    hold = np.tile(np.r_[np.zeros(6), 1.0], (robomimic.Ta, 1))  # still, closed, then still and open to the end
+    plans = [demos[0]["actions"], padded(opened, np.r_[np.zeros(6), -1.0]),
+             padded(np.concatenate([demos[2]["actions"][:grasped], hold]), np.r_[np.zeros(6), -1.0])]
+    assert grasped + len(hold) + robomimic.Ta <= horizon  # a chunk's steps with the cube let go
+
+    def observed(seed, actions):  # the state observation before each action of a plan, from the seed's reset
+        obs, states = env.reset(seed=seed), []
+        for action in actions:
+            states.append(env.state_vector(obs))
+            obs = env.step(action)[0]
+        return np.array(states)
+    seen = [observed(seed, plan) for seed, plan in zip(seeds, plans)]
+    recorded = np.concatenate([demos[0]["obs"][k] for k in robomimic.state_keys("lift")], 1)
+    np.testing.assert_array_equal(seen[0], recorded)  # the expert's replay observes what the expert recorded
+    asked, calls = [0, 0, 0], []
+
+    def replay(obs):
+        chunk, rows = np.zeros((len(obs), robomimic.Tp, 7)), []
+        for row, stack in enumerate(obs):
+            k = [robomimic.Ta * n for n in asked]  # each episode's next step, if it is still running
+            (e,) = [e for e in range(3) if k[e] < len(seen[e]) and np.array_equal(stack[-1], seen[e][k[e]])]
+            np.testing.assert_array_equal(stack[0], seen[e][max(k[e] - 1, 0)])  # the step before, or the first again
+            part = plans[e][k[e]:k[e] + robomimic.Tp]
+            chunk[row] = np.concatenate([part, np.repeat(part[-1:], robomimic.Tp - len(part), 0)])
+            rows.append((e, k[e]))
+            asked[e] += 1
+        calls.append(rows)
         return chunk
 
-    scores = robomimic.evaluate("toolhang", still, options("toolhang", episodes=3, horizon=20), batch=2)
-    assert scores == {"success": 0.0, "per_episode": [0, 0, 0], "steps": [20, 20, 20],
-                      "stages": {"frame in stand": 0.0}}
-    assert shapes == [(2, 2, 53)] * 3 + [(1, 2, 53)] * 3  # ceil(20 / Ta) chunks per batch of episodes
+    scores = robomimic.evaluate("lift", replay, options("lift", episodes=3, horizon=horizon), batch=2)
+    steps = [succeeded, horizon, horizon]
+    assert scores == {"success": pytest.approx(100 / 3), "per_episode": [1, 0, 0], "steps": steps,
+                      "stages": {"cube grasped": pytest.approx(200 / 3)}}
+    # lock step: every live episode of a batch is asked at each chunk, an ended one no more
+    assert calls == [[(e, k) for e in batch if k < steps[e]] for batch in ([0, 1], [2])
+                     for k in range(0, horizon, robomimic.Ta)]
 
 
+def our_row(out, name):
+    """Our numbers in a printed table's row (the paper's, in brackets, left out)."""
+    (line,) = [line for line in out.splitlines() if line.startswith(f"{name} ")]
+    return [float(cell.split()[0]) for cell in line.split("|")[1:]]
 
 
-def test_table_script_trains_and_evaluates_on_transport(tmp_path):
-    """python -m benchmarks.robomimic_table runs train.py then eval.py (the commands users type) at a tiny budget."""
+def stage_row(out, stage):
+    """The numbers after `stage:` in the printed stages below a table."""
+    (line,) = [line for line in out.splitlines() if f" {stage}:" in line]
+    return [float(v) for v in line.split(f"{stage}:")[1].split()]
+
+
+def rewrite_scores(folder, scores):
+    """Replace a finished run's eval.json results by others: scores = [(per-episode successes, {stage: share})
+    per NFE], the success rate theirs."""
+    record = json.loads((folder / "eval.json").read_text())
+    for result, (per_episode, stages) in zip(record["results"], scores, strict=True):
+        result.update(success=100 * float(np.mean(per_episode)), per_episode=per_episode, stages=stages)
+    record["episodes"] = len(per_episode)
+    (folder / "eval.json").write_text(json.dumps(record))
+
+
+def test_table_script_trains_and_evaluates_on_transport(tmp_path, capsys):
+    """python -m benchmarks.robomimic_table runs train.py then eval.py (the commands users type) at a tiny budget;
+    its table holds the run's scores: at this budget they are all 0, so the run's eval.json is then rewritten with
+    other scores and the table asked again (the finished run is kept): it must show those."""
+    from benchmarks import robomimic_table
+
     data = tmp_path / "demos.hdf5"
     robomimic.write_hdf5(data, synthetic_demos("transport", [20, 20]), robomimic.env_args("transport"),
-                         {"expert_episodes": 2, "expert_successes": 2})
-    out = run("-m", "benchmarks.robomimic_table", "--task", "transport", "--out", str(tmp_path / "table"), "--methods",
-              "rmfp-v", "--data", str(data), "--epochs", "1", "--episodes", "1", "--horizon", "8", "--", *TINY).stdout
-    assert "Table V" in out and "RMF-v " in out and "(90.0)" in out and "(92.0)" in out and "Expert" in out
-    table = json.loads((tmp_path / "table" / "table.json").read_text())
-    assert set(table["table"]) == {"rmfp-v"} and table["table"]["rmfp-v"] == [0.0] * 4 and table["expert"] == 100.0
-    assert "Stages reached" in out and set(table["stages"]["rmfp-v"]) == {"trash in trash bin", "hammer in target bin"}
-    scores = json.loads((tmp_path / "table" / "rmfp-v-seed0" / "eval.json").read_text())
+                         {"expert_episodes": 4, "expert_successes": 3})
+    command = ["--task", "transport", "--out", str(tmp_path / "table"), "--methods", "rmfp-v", "--data", str(data),
+               "--epochs", "1", "--episodes", "1", "--horizon", "8", "--results", str(tmp_path / "results"), "--",
+               *TINY]
+    out = run("-m", "benchmarks.robomimic_table", *command).stdout
+
+    def result_rows():  # the result file's (method, NFE, success, stages), what RESULTS.md is rendered from
+        rows = json.loads((tmp_path / "results" / "table5_transport.json").read_text())["rows"]
+        return [(r["method"], r["nfe"], r["success"], r["trash_in_trash_bin"], r["hammer_in_target_bin"])
+                for r in rows]
+    assert "Table V" in out and "(90.0)" in out and "(92.0)" in out  # the paper's RMF-v row beside ours
+    folder = tmp_path / "table" / "rmfp-v-seed0"
+    scores = json.loads((folder / "eval.json").read_text())
     assert scores["step"] == 1 and scores["config"]["task"] == "transport"  # 40 windows: one batch, one step
-    assert [r["nfe"] for r in scores["results"]] == [1, 2, 5, 10] and all(r["steps"] == [8] for r in scores["results"])
+    results = scores["results"]
+    assert [r["nfe"] for r in results] == [1, 2, 5, 10] and all(r["steps"] == [8] for r in results)
+    assert all(r["success"] == 100 * np.mean(r["per_episode"]) and len(r["per_episode"]) == 1 for r in results)
+    stages = ("trash in trash bin", "hammer in target bin")
+    table = json.loads((tmp_path / "table" / "table.json").read_text())
+    assert table["table"] == {"rmfp-v": [r["success"] for r in results]} and table["steps"] == {"rmfp-v": 1}
+    assert table["stages"] == {"rmfp-v": {s: [r["stages"][s] for r in results] for s in stages}}
+    assert our_row(out, "RMF-v") == table["table"]["rmfp-v"]
+    assert [stage_row(out, s) for s in stages] == [table["stages"]["rmfp-v"][s] for s in stages]
+    assert table["expert"] == 75.0 and our_row(out, "Expert") == [75.0] * 4  # 3 of the recording's 4 episodes
+    assert result_rows() == [("RMF-v", r["nfe"], r["success"], *(r["stages"][s] for s in stages)) for r in results]
+    written = (folder / "ckpt" / "model.safetensors").stat().st_mtime_ns
+
+    rewrite_scores(folder, [([1], {stages[0]: 100.0, stages[1]: 100.0}), ([0], {stages[0]: 100.0, stages[1]: 0.0}),
+                            ([1], {stages[0]: 0.0, stages[1]: 100.0}), ([1], {stages[0]: 0.0, stages[1]: 0.0})])
+    robomimic_table.main(command)  # in this process: the run is kept, neither trained nor evaluated again
+    out = capsys.readouterr().out
+    table = json.loads((tmp_path / "table" / "table.json").read_text())
+    assert table["table"]["rmfp-v"] == our_row(out, "RMF-v") == [100.0, 0.0, 100.0, 100.0]
+    assert table["stages"]["rmfp-v"] == {stages[0]: [100.0, 100.0, 0.0, 0.0], stages[1]: [100.0, 0.0, 100.0, 0.0]}
+    assert [stage_row(out, s) for s in stages] == [[100.0, 100.0, 0.0, 0.0], [100.0, 0.0, 100.0, 0.0]]
+    assert result_rows() == [("RMF-v", 1, 100.0, 100.0, 100.0), ("RMF-v", 2, 0.0, 100.0, 0.0),
+                             ("RMF-v", 5, 100.0, 0.0, 100.0), ("RMF-v", 10, 100.0, 0.0, 0.0)]
+    assert (folder / "ckpt" / "model.safetensors").stat().st_mtime_ns == written
 
 
 def test_train_on_transport_cameras(tmp_path):
@@ -419,17 +514,47 @@ def test_train_on_transport_cameras(tmp_path):
     assert chunk.shape == (3, 16, 14) and np.isfinite(chunk).all()
 
 
-def test_budget_script_trains_each_budget_and_draws_the_curves(tmp_path):
+def test_budget_script_trains_each_budget_and_draws_the_curves(tmp_path, capsys):
     """python -m benchmarks.robomimic_budget: one run per (method, epochs), each evaluated at its NFEs, the table,
-    budget.json and the PNG."""
+    budget.json and the PNG; each point is its run's scores (all 0 at this budget, so the runs' eval.json are then
+    rewritten with others and the curves asked again: the points must follow them, each to its own budget)."""
+    from benchmarks import robomimic_budget
+
     data = tmp_path / "demos.hdf5"
     robomimic.write_hdf5(data, synthetic_demos("toolhang", [20, 20]), robomimic.env_args("toolhang"))
-    out = run("-m", "benchmarks.robomimic_budget", "--task", "toolhang", "--data", str(data), "--methods", "rfmp",
-              "--epochs", "1", "2", "--nfe", "1", "--episodes", "1", "--horizon", "8", "--out",
-              str(tmp_path / "budget"), "--", *TINY).stdout
+    command = ["--task", "toolhang", "--data", str(data), "--methods", "rfmp", "--epochs", "1", "2", "--nfe", "1",
+               "--episodes", "1", "--horizon", "8", "--out", str(tmp_path / "budget"), "--results",
+               str(tmp_path / "results"), "--", *TINY]
+
+    def result_rows():  # the result file's (epochs, steps, success, stage), what RESULTS.md is rendered from
+        rows = json.loads((tmp_path / "results" / "toolhang_budget.json").read_text())["rows"]
+        assert [r["nfe"] for r in rows] == [1, 1]
+        return [(r["epochs"], r["steps"], r["success"], r["frame_in_stand"]) for r in rows]
+    out = run("-m", "benchmarks.robomimic_budget", *command).stdout
     record = json.loads((tmp_path / "budget" / "budget.json").read_text())
     points = record["points"]["rfmp"]
-    assert [p["epochs"] for p in points] == [1, 2] and [p["steps"] for p in points] == [1, 2]  # 40 windows: a batch
-    assert all(p["success"] == {"1": 0.0} and set(p["stages"]["1"]) == {"frame in stand"} for p in points)
+    folders = [tmp_path / "budget" / f"rfmp-e{e}-seed0" for e in (1, 2)]
+    runs = [json.loads((folder / "eval.json").read_text()) for folder in folders]
+    assert [p["epochs"] for p in points] == [1, 2]
+    assert [p["steps"] for p in points] == [r["step"] for r in runs] == [1, 2]
+    for point, scores in zip(points, runs):  # 40 windows: a batch, one step an epoch
+        (result,) = scores["results"]
+        assert result["nfe"] == 1 and result["steps"] == [8]
+        assert result["success"] == 100 * np.mean(result["per_episode"])
+        assert point["success"] == {"1": result["success"]} and point["stages"] == {"1": result["stages"]}
+        assert set(result["stages"]) == {"frame in stand"}
     assert record["paper"]["rfmp"] == [60.0, 60.0, 60.0, 64.0] and "RFM       1 epochs      1 steps" in out
+    assert result_rows() == [(e, r["step"], r["results"][0]["success"], r["results"][0]["stages"]["frame in stand"])
+                             for e, r in zip((1, 2), runs)]
     assert (tmp_path / "budget" / "budget.png").stat().st_size > 10_000
+
+    rewrite_scores(folders[0], [([1, 0], {"frame in stand": 100.0})])  # as if of two episodes each
+    rewrite_scores(folders[1], [([0, 0], {"frame in stand": 50.0})])
+    robomimic_budget.main(command)  # in this process: both runs are kept
+    out = capsys.readouterr().out
+    points = json.loads((tmp_path / "budget" / "budget.json").read_text())["points"]["rfmp"]
+    assert [p["success"] for p in points] == [{"1": 50.0}, {"1": 0.0}]
+    assert [p["stages"] for p in points] == [{"1": {"frame in stand": 100.0}}, {"1": {"frame in stand": 50.0}}]
+    assert "1 steps | NFE 1:  50.0 (60), frame in stand 100 |" in out
+    assert "2 steps | NFE 1:   0.0 (60), frame in stand 50 |" in out
+    assert result_rows() == [(1, 1, 50.0, 100.0), (2, 2, 0.0, 50.0)]
