@@ -44,6 +44,7 @@ SECTIONS = {
     "table1_lasa": ("Table I: spherical LASA", "python -m benchmarks.lasa_table"),
     "table2_pusht": ("Table II: spherical Push-T", "python -m benchmarks.pusht_table"),
     "pusht_budget": ("Push-T against the training budget", "python -m benchmarks.pusht_budget"),
+    "pusht_ablation": ("Push-T: what moves RMF's one-NFE entries", "python -m benchmarks.pusht_ablation"),
     "table3_kitchen": ("Table III: Franka Kitchen", "python -m benchmarks.kitchen_table"),
     "table4_toolhang": ("Table IV: Robomimic Tool Hang", "python -m benchmarks.robomimic_table --task toolhang"),
     "toolhang_budget": ("Tool Hang against the training budget", "python -m benchmarks.robomimic_budget --task toolhang"),

@@ -299,6 +299,47 @@ def test_pusht_table_and_budget_benchmarks_run_end_to_end(tmp_path, demos):
     assert (tmp_path / "budget" / "budget.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_pusht_ablation_runs_its_arms_and_shares_table_runs(tmp_path, demos):
+    """An arm that changes nothing is Table II's run (same folder, not trained again); the others train with their
+    one option changed (the run's own config says so); each row is the run's two evaluations, the 50-episode one and
+    the second one, with the standard error of its per-episode scores."""
+    common = ["--data", str(demos), "--episodes", "2", "--jobs", "1", "--results", str(tmp_path / "results")]
+    run("-m", "benchmarks.pusht_table", "--out", str(tmp_path / "table"), "--methods", "rmfp-x1", "--epochs", "1",
+        *common, "--", *TINY, "--max-steps", "2")
+    kept = (tmp_path / "table" / "rmfp-x1-seed0" / "eval.json").stat().st_mtime_ns
+    out = run("-m", "benchmarks.pusht_ablation", "--arms", "x1", "x1-hemi", "--epochs", "1",
+              "--table", str(tmp_path / "table"), "--out", str(tmp_path / "abl"), "--episodes-extra", "3", *common,
+              "--", *TINY, "--max-steps", "2").stdout
+    shared = tmp_path / "table" / "rmfp-x1-seed0"
+    assert (shared / "eval.json").stat().st_mtime_ns == kept and (shared / "eval_3.json").exists()
+    assert [p.name for p in (tmp_path / "abl").iterdir() if p.is_dir()] == ["x1-hemi-seed0"]
+    config = json.loads((tmp_path / "abl" / "x1-hemi-seed0" / "eval.json").read_text())["config"]
+    assert config["prior"] == "hemi" and config["epochs"] == 1 and config["method"] == "rmfp-x1"
+    rows = json.loads((tmp_path / "results" / "pusht_ablation.json").read_text())["rows"]
+    for arm, folder in (("x1", shared), ("x1-hemi", tmp_path / "abl" / "x1-hemi-seed0")):
+        first = json.loads((folder / "eval.json").read_text())["results"]
+        second = json.loads((folder / "eval_3.json").read_text())["results"]
+        mine = [r for r in rows if r["method"] == arm]
+        assert [r["coverage"] for r in mine] == [r["coverage"] for r in first]
+        assert [r["coverage_extra"] for r in mine] == [r["coverage"] for r in second]
+        assert all(len(r["per_episode"]) == 3 for r in second)
+        assert mine[0]["coverage_extra_se"] == pytest.approx(100 * np.std(second[0]["per_episode"], ddof=1) / 3 ** 0.5)
+    assert "x1-hemi" in out and "(2 episodes in brackets)" in out
+
+
+def test_pusht_ablation_longer_arms_train_longer_in_their_own_folder():
+    from benchmarks import pusht_ablation
+
+    args = pusht_ablation.Args(epochs=4, data="d.zarr")
+    folder, train, evaluate, epochs = pusht_ablation.run_options(args, "v-longer", 1, ["--max-steps", "2"])
+    assert (folder.name, epochs, folder.parent.name) == ("v-longer-seed1", 6, "pusht_ablation")
+    assert train == ["--task", "pusht", "--method", "rmfp-v", "--data", "d.zarr", "--seed", 1, "--max-steps", "2"]
+    folder, train, _, epochs = pusht_ablation.run_options(args, "x1", 1)
+    assert (folder.parent.name, folder.name, epochs) == ("pusht_table", "rmfp-x1-seed1", 4)
+    assert pusht_ablation.run_options(args, "v-semi5", 0)[1][-2:] == ["--lambda-semi", "5"]
+    assert evaluate == ["--nfe", 1, 2, 5, 10, "--episodes", 50]
+
+
 def test_image_training_data_are_the_frames_of_the_recorded_states(demos):
     obs, chunks = pusht.training_data(envs.load("pusht").options(data=str(demos), obs="image"))
     states_obs, state_chunks = pusht.training_data(envs.load("pusht").options(data=str(demos)))
