@@ -41,7 +41,8 @@ writes ours atomically (python -m envs.experts.robomimic records the demonstrati
 data/<task>_expert.hdf5, is recorded on first use).
 
 Exports: TASKS (the "lift", "can", "toolhang" and "transport" Tasks), ROBOSUITE, To, Tp, Ta, EPOCHS, state_keys, camera_keys,
-default_data, env_args, env_kwargs, make_env, RobomimicEnv, load_hdf5, write_hdf5, training_data, evaluate, table.
+default_data, env_args, env_kwargs, make_env, RobomimicEnv, load_hdf5, write_hdf5, training_data, Episode, evaluate,
+table.
 """
 import functools
 import json
@@ -50,6 +51,7 @@ import pathlib
 import numpy as np
 
 import envs
+from envs.workers import rollouts
 from manifolds import Euclidean
 
 To, Tp, Ta = 2, 16, 8
@@ -290,50 +292,61 @@ STAGES = {  # task -> stage name -> test on the robosuite environment; an episod
 }
 
 
-def evaluate(task, policy, options, batch=EVAL_BATCH):
+class Episode:
+    """One evaluation episode in its own simulator, as envs/workers.py runs it: reset(seed) -> the first observation
+    record; advance(actions (Ta, D)) -> (a record per step executed, finished: success or the horizon reached);
+    result() -> its success, steps and the STAGES it reached at some step. A record holds "state" (the state
+    vector) and, with cameras, the camera frames."""
+
+    def __init__(self, task, cameras, horizon):
+        self.task, self.cams, self.horizon = task, camera_keys(task) if cameras else [], horizon
+        self.env = RobomimicEnv(task, cameras=cameras)
+
+    def reset(self, seed):
+        self.steps, self.success, self.stages = 0, False, dict.fromkeys(STAGES[self.task], False)
+        return self._record(self.env.reset(seed=seed))
+
+    def advance(self, actions):
+        records = []
+        for action in actions:
+            obs, _, done, _ = self.env.step(action)
+            records.append(self._record(obs))
+            self.steps += 1
+            for name, reached in STAGES[self.task].items():
+                self.stages[name] |= bool(reached(self.env.env))
+            if done or self.steps >= self.horizon:
+                self.success = done
+                return records, True
+        return records, False
+
+    def result(self):
+        return {"success": self.success, "steps": self.steps, "stages": self.stages}
+
+    def close(self):
+        self.env.env.close()
+
+    def _record(self, obs):
+        return {"state": self.env.state_vector(obs), **{k: obs[k] for k in self.cams}}
+
+
+def evaluate(task, policy, options, batch=EVAL_BATCH, workers=None):
     """Roll the policy out on options.episodes (default 50) episodes from seeds 100000 + i, `batch` of them in
     lock step, at most 700 steps each: observe, ask for a chunk of Tp actions, execute its first Ta.
     Returns the success rate (%), per-episode successes and steps, and the share (%) of episodes that reached
-    each of the task's STAGES at some step. options.horizon caps the episodes (tests, quick looks)."""
-    from tqdm import tqdm
-
+    each of the task's STAGES at some step. options.horizon caps the episodes (tests, quick looks).
+    The simulators run in `workers` processes (None: the environment variable RMFP_EVAL_WORKERS, default 0: in
+    this process; envs/workers.py), the policy in this one, its calls the same whatever the number: a seeded
+    policy gives the same per-episode results."""
     n = EVAL_EPISODES if options.episodes is None else options.episodes
     horizon = ROBOSUITE[task]["horizon"] if options.horizon is None else options.horizon
     cams = camera_keys(task) if options.obs == "image" else []
-    success, lengths = np.zeros(n, bool), np.zeros(n, int)
-    stages = {name: np.zeros(n, bool) for name in STAGES[task]}
-    bar = tqdm(total=n * horizon, desc=f"{task} rollouts", unit="step", leave=False)
-    for first in range(0, n, batch):
-        ids = list(range(first, min(n, first + batch)))
-        envs = [RobomimicEnv(task, cameras=bool(cams)) for _ in ids]
-        history = []
-        for env, i in zip(envs, ids):
-            obs = env.reset(seed=EVAL_SEED + i)
-            history.append([{"state": env.state_vector(obs), **{k: obs[k] for k in cams}}] * To)
-        live = list(range(len(ids)))
-        for _ in range(0, horizon, Ta):
-            chunk = policy(_stack([history[j] for j in live], cams))  # (B, Tp, D)
-            for row, j in enumerate(list(live)):
-                for action in chunk[row, :Ta]:
-                    obs, _, done, _ = envs[j].step(action)
-                    history[j].append({"state": envs[j].state_vector(obs), **{k: obs[k] for k in cams}})
-                    history[j] = history[j][-To:]
-                    lengths[ids[j]] += 1
-                    for name, reached in STAGES[task].items():
-                        stages[name][ids[j]] |= bool(reached(envs[j].env))
-                    bar.update()
-                    if done or lengths[ids[j]] >= horizon:
-                        success[ids[j]] = done
-                        live.remove(j)
-                        bar.update(horizon - lengths[ids[j]])
-                        break
-            if not live:
-                break
-        for env in envs:
-            env.env.close()
-    bar.close()
+    results = rollouts(functools.partial(Episode, task, bool(cams), horizon), [EVAL_SEED + i for i in range(n)],
+                       policy, functools.partial(_stack, cams=cams), action_horizon=Ta, horizon=horizon, keep=To,
+                       batch=batch, workers=workers, desc=f"{task} rollouts")
+    success = np.array([r["success"] for r in results], bool)
     return {"success": float(100 * success.mean()), "per_episode": success.astype(int).tolist(),
-            "steps": lengths.tolist(), "stages": {name: float(100 * r.mean()) for name, r in stages.items()}}
+            "steps": [r["steps"] for r in results],
+            "stages": {name: float(100 * np.mean([r["stages"][name] for r in results])) for name in STAGES[task]}}
 
 
 def table(name, results):
