@@ -135,9 +135,10 @@ SHARES = (1, 2, 3, 4)  # p1..p4: the share (%) of episodes with at least k subta
 
 
 def shares(scores):
-    """{"p1": .., "p4": ..}: the share (%) of an evaluation's episodes with at least k subtasks done."""
-    counts = scores["per_episode"]
-    return {f"p{k}": 100.0 * sum(c >= k for c in counts) / len(counts) for k in SHARES}
+    """{"p1": .., "p4": ..} of an evaluation (kitchen.subtask_shares of its per-episode counts, so that they agree
+    with them in an eval.json written before evaluate returned p_k)."""
+    every = kitchen.subtask_shares(scores["per_episode"])
+    return {f"p{k}": every[f"p{k}"] for k in SHARES}
 
 
 def record(args, argv, order, results, ceiling, example, load, figure):

@@ -1,14 +1,23 @@
 """Franka Kitchen on R^3 x S^3 x R^2 (paper Sec. IV-A-1): end-effector pose control of gymnasium-robotics'
 FrankaKitchen-v1 (MuJoCo 3.3.7), its demonstrations and its evaluation.
 
-Simulator: FrankaKitchen-v1 as registered (all seven subtasks, 280 steps of 0.08 s, observation noise:
-uniform, 0.001 rad on the robot's joints and 0.0005 x the object amplitudes), headless. An episode is
+Simulator: FrankaKitchen-v1 (all seven subtasks, 280 steps of 0.08 s), headless. An episode is
 a success when at least 4 of the 7 subtasks (microwave, kettle, bottom burner, top burner, light switch,
 slide cabinet, hinge cabinet) are completed; a subtask is completed when its joints come within 0.3
 (Euclidean norm) of its goal, and counts once it has been. The environment resets to fixed joint positions,
-so every episode starts alike and a seed acts through the observation noise only (which also enters the
-joint action, a velocity added to the noisy joint measurement). MuJoCo 3.12 and later fail the environment's
-joint type check, hence the pin.
+so every episode starts alike and a seed acts through the observation noise only (it enters the controller's
+set point through the measured joints). MuJoCo 3.12 and later fail the environment's joint type check, hence the pin.
+
+Observation noise: D4RL's and Diffusion Policy's ratio, NOISE_RATIO = 0.1, for the robot and the objects (v1
+registers 0.01 and 0.0005). v1 adds ratio x amp x U(-1, 1) to each observed position, amp being franka_config.xml's
+pos_noise_amp: 0.1 on the 9 robot joints, so +-0.01 rad (m for the fingers). For object qpos j (9..29) v1 takes
+amp[j - 1] (`robot_pos_noise_amp[8:]`), where D4RL's adept_envs takes amp[j] (`robot_pos_noise_amp[-21:]` of 30,
+scaled by its robot ratio too). Measured over 300 resets (observation minus qpos, largest |difference|): +-0.01 on
+the joints (standard deviation 0.0054-0.0060, uniform's 0.0058), on qpos 9 (a burner knob), 21-23 (right hinge door,
+microwave, kettle x) and 27-29 (kettle quaternion x, y, z); +-0.0005 on 10-11, 18-20, 24-26; +-0.00005 on 12-17.
+D4RL's indexing gives +-0.01 to 20-22 and 26-28 instead, +-0.0005 to 9-10, 17-19, 23-25 and 29. Velocities (not in
+D4RL's observation): +-0.01 on the joints, the objects' without the shift. v1 scores subtasks on the true positions,
+D4RL's and Diffusion Policy's environment on the noisy ones.
 
 Action manifold A = R^3 x S^3 x R^2, D = 9 (Product(Euclidean(3), Sphere(3), Euclidean(2))): the commanded
 end-effector pose and finger positions. Coordinates: u = (p - WORKSPACE_CENTRE) / WORKSPACE_SCALE for the
@@ -30,15 +39,23 @@ Evaluation: 50 episodes from seeds 100000 + i, 280 steps each (the registered li
 
 Demonstrations: `load_minari` reads minari's `main_data.hdf5` (episode_N/{observations/observation,
 actions, rewards, terminations, truncations}); `load_d4rl` reads D4RL's flat kitchen hdf5 (observations
-(N, 60), actions (N, 9), terminals, and timeouts where present). Both keep joint space from the file and make
-each step's action the end-effector pose that forward kinematics gives for the next step's joints (and its fingers).
-`python -m envs.experts.kitchen` generates our own, written in the same minari layout; the default --data,
-data/kitchen_expert.hdf5, is recorded on first use.
+(N, 60), actions (N, 9), terminals, and timeouts where present); `load_dp_arrays` reads Diffusion Policy's low-dim
+kitchen folder (DP_FILES); `load_demonstrations` picks by the path. All three hold joint space (`joint_episodes`:
+observed states, native joint actions) and make each step's action the end-effector pose that forward kinematics
+gives for the next step's joints, with the fingers' set point of the step's native action (`pose_labels`).
+`python -m benchmarks.kitchen_labels` checks that these labels, replayed through the controller, complete the
+subtasks that the joint actions do: on the seven-subtask expert's own recording (--expert 10), 7/10 episodes,
+the three misses each a microwave (an earlier expert version: 4/6; with the next frame's fingers as the label, 0/6).
+`python -m envs.experts.kitchen` generates our own, written in the same minari layout with the commanded poses as
+actions; the default --data, data/kitchen_expert.hdf5, is recorded on first use.
+KitchenPoseEnv.step's info["native"] is the joint action it sent; reset_to starts an episode from a recorded state.
 
-Exports: TASKS (the "kitchen" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, SUBTASKS, to_action, from_action, pin_quaternions,
-KitchenPoseEnv, state_observation, load_minari, load_d4rl, load_demonstrations, episodes_to_arrays, training_data,
-evaluate, table.
+Exports: TASKS (the "kitchen" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, SUBTASKS, NOISE_RATIO, DP_FILES,
+CONTROL_DT, to_action, from_action, pin_quaternions, KitchenPoseEnv, state_observation, JointEpisode, finger_targets,
+pose_labels, joint_episodes, load_minari, load_d4rl, load_dp_arrays, load_demonstrations, episodes_to_arrays,
+training_data, subtask_shares, evaluate, table.
 """
+import collections
 import pathlib
 
 import gymnasium
@@ -57,7 +74,12 @@ SUCCESS_SUBTASKS = 4
 WORKSPACE_CENTRE, WORKSPACE_SCALE = np.array([-0.35, 0.45, 2.2]), 0.25
 EVAL_EPISODES, EVAL_STEPS, EVAL_SEED = 50, 280, 100_000
 DEFAULT_DATA = "data/kitchen_expert.hdf5"
+NOISE_RATIO = 0.1  # D4RL's and Diffusion Policy's robot and object observation noise ratios (v1 registers 0.01, 0.0005)
 STATE = np.r_[0:9, 18:39]  # joint and object positions in FrankaKitchen-v1's 59-number observation
+VELOCITY = np.r_[9:18, 39:59]  # and their velocities
+KETTLE_QUAT = np.s_[26:30]  # the kettle's free-joint quaternion in qpos
+DP_FILES = ("observations_seq.npy", "actions_seq.npy", "existence_mask.npy")
+CONTROL_DT = 0.08  # s: FrankaKitchen-v1's control step (40 x 2 ms), over which a native action's velocity acts
 
 
 def to_action(position, quaternion, fingers):
@@ -91,11 +113,12 @@ class KitchenPoseEnv(gymnasium.Env):
     """FrankaKitchen-v1 driven by end-effector poses. reset(seed) -> (obs (30,), info); step(action (9,) on A)
     -> (obs, reward, terminated, truncated, info); info["completed"] lists the subtasks done so far."""
 
-    def __init__(self, max_steps=EVAL_STEPS):
+    def __init__(self, max_steps=EVAL_STEPS, robot_noise_ratio=NOISE_RATIO, object_noise_ratio=NOISE_RATIO):
         import gymnasium_robotics
 
         gymnasium.register_envs(gymnasium_robotics)
-        self.env = gymnasium.make("FrankaKitchen-v1", max_episode_steps=max_steps, disable_env_checker=True)
+        self.env = gymnasium.make("FrankaKitchen-v1", max_episode_steps=max_steps, disable_env_checker=True,
+                                  robot_noise_ratio=robot_noise_ratio, object_noise_ratio=object_noise_ratio)
         self.kitchen = self.env.unwrapped
         self.model, self.data = self.kitchen.model, self.kitchen.data
         self.dt = self.kitchen.robot_env.dt
@@ -116,7 +139,20 @@ class KitchenPoseEnv(gymnasium.Env):
         obs, reward, terminated, truncated, info = self.env.step(native)
         self.raw = obs["observation"].copy()
         self.completed = list(info["episode_task_completions"])
-        return state_observation(self.raw), reward, terminated, truncated, {"completed": self.completed}
+        return state_observation(self.raw), reward, terminated, truncated, {"completed": self.completed,
+                                                                           "native": native}
+
+    def reset_to(self, qpos, qvel=None, seed=None):
+        """reset(seed), then a recorded start: joint and object positions qpos (30,) and velocities qvel (29,; zero
+        where None) set in the simulator and observed as they are (the kettle's quaternion normalised)."""
+        self.reset(seed=seed)
+        qpos = np.array(qpos, float)
+        qpos[KETTLE_QUAT] /= np.linalg.norm(qpos[KETTLE_QUAT])
+        qvel = np.zeros(self.model.nv) if qvel is None else np.asarray(qvel, float)
+        self.kitchen.robot_env.set_state(qpos, qvel)
+        self.kitchen.robot_env._last_robot_qpos = qpos[:9].copy()  # the measurement the next native action adds to
+        self.raw = np.concatenate([qpos[:9], qvel[:9], qpos[9:], qvel[9:]])
+        return state_observation(self.raw), {"completed": []}
 
     @property
     def qpos(self):
@@ -131,10 +167,28 @@ class KitchenPoseEnv(gymnasium.Env):
         return self.controller.forward(self.data.qpos[:9])
 
 
-def _poses_from_joints(controller, joints):
-    """Joint positions (T, >= 9) -> actions (T, 9) on A: the forward kinematics of the site, and the fingers."""
-    poses = [controller.forward(q) for q in joints]
-    return to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]), joints[:, 7:9])
+JointEpisode = collections.namedtuple("JointEpisode", "state actions qvel")
+JointEpisode.__doc__ = """A joint-space demonstration: state (L, 30) the observed joint and object positions, actions
+(T, 9) FrankaKitchen-v1's native joint actions, qvel (29,) the observed velocities at the start, or None where the file
+has none. L = T + 1 where the file holds the observation after the last action (minari's), else L = T."""
+
+
+def finger_targets(episode):
+    """The fingers' set points (T, 2) of a JointEpisode's native actions, as FrankaKitchen-v1 (and D4RL's env)
+    computes them: the measured fingers plus 2 a x 0.08 s, within [0, 0.04] m."""
+    velocity = 2 * np.clip(episode.actions[:, 7:9], -1, 1)
+    return np.clip(episode.state[:len(episode.actions), 7:9] + velocity * CONTROL_DT, 0, FINGER_MAX)
+
+
+def pose_labels(controller, episode):
+    """A JointEpisode's actions (T, 9) on A: each step's label is the site pose of the next observed joints (the
+    last step of an episode without a final observation keeps its own) and the fingers' set point of its native
+    action (finger_targets: where the fingers were sent, which keeps a grasp's squeeze; where they got to does not)."""
+    joints = episode.state[:, :9]
+    following = joints[1:len(episode.actions) + 1]
+    following = np.concatenate([following, joints[len(following):len(episode.actions)]])
+    poses = [controller.forward(q) for q in following]
+    return to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]), finger_targets(episode))
 
 
 def _controller():
@@ -144,45 +198,42 @@ def _controller():
     return PoseController(gymnasium.make("FrankaKitchen-v1", disable_env_checker=True).unwrapped.model)
 
 
+def _labelled(episodes):
+    """JointEpisodes -> [(obs (T, 30), actions (T, 9) on A)]."""
+    controller = _controller() if episodes else None
+    return [(e.state[:len(e.actions)], pose_labels(controller, e)) for e in episodes]
+
+
 def _read(h5, key, path):
     if key not in h5:
         raise ValueError(f"{path} has no {key!r}")
     return np.asarray(h5[key][()])
 
 
-def load_minari(path):
-    """Episodes [(obs (T, 30), actions (T, 9) on A)] of a minari Franka Kitchen main_data.hdf5, or of our
-    expert's file in that layout (whose actions are the commanded poses already). Joint-space actions are
-    replaced by the pose that forward kinematics gives for the next observed joints."""
+def _read_minari(path):
+    """Whether the file's actions are poses (our expert's attrs), and its episodes [(observation (T+1, 59),
+    actions (T, 9))] in episode order."""
     import h5py
 
-    path, episodes, controller = pathlib.Path(path), [], None
+    episodes = []
     with h5py.File(path, "r") as h5:
         names = sorted((k for k in h5 if k.startswith("episode_")), key=lambda k: int(k.split("_")[1]))
         if not names:
             raise ValueError(f"{path} has no episode_N groups (minari's layout)")
-        poses = h5.attrs.get("actions") == "pose"
         for name in names:
             obs = _read(h5, f"{name}/observations/observation", path).astype(np.float64)
             actions = _read(h5, f"{name}/actions", path).astype(np.float64)
             if obs.ndim != 2 or obs.shape[1] != 59 or actions.shape != (len(obs) - 1, 9):
                 raise ValueError(f"{path}: {name}/observations/observation must be (T+1, 59) and {name}/actions "
                                  f"(T, 9), got {obs.shape} and {actions.shape}")
-            if not poses:
-                controller = controller or _controller()
-                actions = _poses_from_joints(controller, obs[1:, :9])
-            episodes.append((state_observation(obs[:-1]), actions))
-    return episodes
+            episodes.append((obs, actions))
+        return h5.attrs.get("actions") == "pose", episodes
 
 
-def load_d4rl(path):
-    """Episodes [(obs (T, 30), actions (T, 9) on A)] of a D4RL kitchen hdf5: observations (N, 60) (joints 9,
-    objects 21, goal 30), actions (N, 9) joint velocities, terminals (N,) and, where the file has them, timeouts
-    (N,) ending the episodes (D4RL's loader takes timeouts as optional; its kitchen generator writes none).
-    Each step's action becomes the pose of the next step's joints (the last step of an episode keeps its own)."""
+def _read_d4rl(path):
+    """JointEpisodes of a D4RL kitchen hdf5 (no final observations, no velocities)."""
     import h5py
 
-    path = pathlib.Path(path)
     with h5py.File(path, "r") as h5:
         obs, actions = _read(h5, "observations", path).astype(np.float64), _read(h5, "actions", path)
         terminals = _read(h5, "terminals", path).astype(bool)
@@ -194,29 +245,93 @@ def load_d4rl(path):
                          f"{obs.shape}, {actions.shape}, {terminals.shape} and {timeouts.shape}")
     ends = terminals | timeouts
     ends[-1] = True
-    controller, episodes, start = _controller(), [], 0
-    for end in np.flatnonzero(ends) + 1:
-        joints = obs[start:end, :9]
-        next_joints = np.concatenate([joints[1:], joints[-1:]])
-        episodes.append((obs[start:end, :30], _poses_from_joints(controller, next_joints)))
-        start = end
-    return episodes
+    starts = np.r_[0, np.flatnonzero(ends)[:-1] + 1]
+    return [JointEpisode(obs[a:b, :30], actions[a:b].astype(np.float64), None)
+            for a, b in zip(starts, np.flatnonzero(ends) + 1)]
 
 
-def load_demonstrations(path):
-    """The episodes of a kitchen hdf5 file in minari's layout (episode_N groups) or D4RL's (flat arrays)."""
+def _read_dp(folder):
+    """JointEpisodes of Diffusion Policy's low-dim kitchen arrays (no final observations, no velocities)."""
+    folder = pathlib.Path(folder)
+    for name in DP_FILES:
+        if not (folder / name).is_file():
+            raise ValueError(f"{folder} has no {name} (Diffusion Policy's kitchen arrays: {', '.join(DP_FILES)})")
+    obs, actions, mask = (np.load(folder / name) for name in DP_FILES)
+    if obs.ndim != 3 or obs.shape[2] != 60:
+        raise ValueError(f"{folder / DP_FILES[0]}: observations must be (N, T, 60), got {obs.shape}")
+    if actions.shape != (*obs.shape[:2], 9):
+        raise ValueError(f"{folder / DP_FILES[1]}: actions must be (N, T, 9) beside observations {obs.shape}, "
+                         f"got {actions.shape}")
+    if mask.shape != obs.shape[:2] or not np.isin(mask, (0, 1)).all():
+        raise ValueError(f"{folder / DP_FILES[2]}: existence_mask must be (N, T) of 0 and 1 beside observations "
+                         f"{obs.shape}, got {mask.shape} {mask.dtype}")
+    lengths = mask.sum(1).astype(int)
+    steps = np.arange(mask.shape[1])
+    bad = np.flatnonzero((mask.astype(bool) != (steps < lengths[:, None])).any(1) | (lengths == 0))
+    if len(bad):
+        raise ValueError(f"{folder / DP_FILES[2]}: existence_mask row {bad[0]} is not one or more real steps followed "
+                         f"by padding (Diffusion Policy keeps the first mask.sum() steps of each row)")
+    return [JointEpisode(obs[i, :n, :30].astype(np.float64), actions[i, :n].astype(np.float64), None)
+            for i, n in enumerate(lengths)]
+
+
+def _kind(path):
+    """'dp' (a folder of Diffusion Policy's arrays), 'd4rl' (flat hdf5 arrays) or 'minari' (episode_N groups)."""
     import h5py
 
     path = pathlib.Path(path)
+    if path.is_dir():
+        return "dp"
     if not path.exists():
         raise FileNotFoundError(f"no Franka Kitchen demonstrations at {path}; generate them with "
                                 f"python -m envs.experts.kitchen --out {path}")
     try:
         with h5py.File(path, "r") as h5:
-            flat = "observations" in h5 and not isinstance(h5["observations"], h5py.Group)
+            return "d4rl" if "observations" in h5 and not isinstance(h5["observations"], h5py.Group) else "minari"
     except OSError as error:
         raise ValueError(f"{path} is not a readable hdf5 file: {error}") from None
-    return load_d4rl(path) if flat else load_minari(path)
+
+
+def joint_episodes(path):
+    """The JointEpisodes of a joint-space source: a minari file, a D4RL file or Diffusion Policy's folder."""
+    kind = _kind(path)
+    if kind != "minari":
+        return _read_dp(path) if kind == "dp" else _read_d4rl(path)
+    poses, episodes = _read_minari(path)
+    if poses:
+        raise ValueError(f"{path} holds commanded poses (our expert's file), not joint actions")
+    return [JointEpisode(state_observation(obs), actions, obs[0, VELOCITY]) for obs, actions in episodes]
+
+
+def load_minari(path):
+    """Episodes [(obs (T, 30), actions (T, 9) on A)] of a minari Franka Kitchen main_data.hdf5, or of our
+    expert's file in that layout (whose actions are the commanded poses already)."""
+    poses, episodes = _read_minari(path)
+    if poses:
+        return [(state_observation(obs[:-1]), actions) for obs, actions in episodes]
+    return _labelled([JointEpisode(state_observation(obs), actions, None) for obs, actions in episodes])
+
+
+def load_d4rl(path):
+    """Episodes [(obs (T, 30), actions (T, 9) on A)] of a D4RL kitchen hdf5: observations (N, 60) (joints 9,
+    objects 21, goal 30), actions (N, 9) joint velocities, terminals (N,) and, where the file has them, timeouts
+    (N,) ending the episodes (D4RL's loader takes timeouts as optional; its kitchen generator writes none)."""
+    return _labelled(_read_d4rl(path))
+
+
+def load_dp_arrays(folder):
+    """Episodes [(obs (T, 30), actions (T, 9) on A)] of Diffusion Policy's low-dim kitchen folder:
+    observations_seq.npy (N, T, 60) float32 as D4RL's rows, actions_seq.npy (N, T, 9) joint velocities,
+    existence_mask.npy (N, T), 1 on the first mask.sum() steps of a row (its real steps), 0 on the padding after
+    (its kitchen_lowdim_dataset.py reads axis 0 as the episodes; BET's loaders of files of these names swap the first
+    two axes first: a file in that layout fails the mask check unless its episodes run longest first)."""
+    return _labelled(_read_dp(folder))
+
+
+def load_demonstrations(path):
+    """The episodes of a kitchen hdf5 file in minari's layout (episode_N groups) or D4RL's (flat arrays), or of
+    a folder of Diffusion Policy's arrays."""
+    return {"dp": load_dp_arrays, "d4rl": load_d4rl, "minari": load_minari}[_kind(path)](path)
 
 
 def episodes_to_arrays(episodes):
@@ -233,10 +348,18 @@ def training_data(options):
     return envs.windows(obs, actions, ends, To, Tp)
 
 
+def subtask_shares(counts):
+    """{"p1": .., "p7": ..}: the share (%) of episodes with at least k subtasks done, Diffusion Policy's p_k
+    (its kitchen runner: np.mean(n_completed >= k) for k = 1..7, as a fraction)."""
+    counts = np.asarray(counts)
+    return {f"p{k}": float(100 * np.mean(counts >= k)) for k in range(1, len(SUBTASKS) + 1)}
+
+
 def evaluate(policy, options):
     """Roll the policy out on options.episodes (default 50) episodes from seeds 100000 + i, all in lock step, 280
     steps each: observe, ask for a chunk of Tp poses, execute its first Ta through the controller.
-    Returns the success rate (%, >= 4 subtasks), the mean number of subtasks and the per-episode counts."""
+    Returns the success rate (%, >= 4 subtasks: p4), the mean number of subtasks (7 x Diffusion Policy's
+    mean_score), p1..p7 (subtask_shares), the per-episode counts and the subtasks each completed."""
     from tqdm import tqdm
 
     n = EVAL_EPISODES if options.episodes is None else options.episodes
@@ -251,13 +374,16 @@ def evaluate(policy, options):
                 history[i].append(obs)
     counts = np.array([len(e.completed) for e in sims])
     return {"success": float(100 * np.mean(counts >= SUCCESS_SUBTASKS)), "subtasks": float(counts.mean()),
-            "per_episode": counts.tolist(), "completed": [e.completed for e in sims]}
+            **subtask_shares(counts), "per_episode": counts.tolist(), "completed": [e.completed for e in sims]}
 
 
 def table(name, results):
-    """One row in the layout of Table III: success rate (%) per NFE, and the mean number of subtasks."""
-    return envs.nfe_table(name, results, (("succ%", "success", 6, ".1f"), ("tasks", "subtasks", 6, ".2f")),
-                          name_width=13)
+    """One row in the layout of Table III per NFE: the success rate (%, which is p4), p1..p3 (%) and the mean
+    number of subtasks (p_k from the per-episode counts where an older result lacks them)."""
+    rows = [{**subtask_shares(r["per_episode"]), **r} for r in results]
+    columns = (("succ%", "success", 5, ".1f"), *((f"p{k}", f"p{k}", 3, ".0f") for k in (1, 2, 3)),
+               ("tasks", "subtasks", 6, ".2f"))
+    return envs.nfe_table(name, rows, columns, name_width=13)
 
 
 TASKS = {"kitchen": envs.Task(

@@ -1,6 +1,7 @@
 """envs/kitchen.py, envs/kitchen_control.py and envs/experts/kitchen.py: the site Jacobian against finite differences,
-IK tracking of a reachable pose, joint limits under arbitrary commands, quaternion pinning, the D4RL and minari
-loaders on files written here, the expert and its generator's file, the evaluation loop, train/eval and Table III."""
+IK tracking of a reachable pose, joint limits under arbitrary commands, quaternion pinning, the D4RL, minari and
+Diffusion Policy loaders on files written here, the expert and its generator's file, the evaluation loop, train/eval
+and Table III."""
 import json
 import os
 import pathlib
@@ -56,15 +57,26 @@ def test_forward_kinematics_is_the_simulators_site_and_the_jacobian_its_derivati
 
 
 def test_ik_tracks_a_reachable_pose_to_millimetres_and_degrees(env):
-    obs, _ = env.reset(seed=1)
+    """Without observation noise the hand settles on the pose; at the default noise (joints measured within
+    +-0.01 rad) it jitters about it: within 15 mm and 3 degrees at every step, its mean within 3 mm."""
+    quiet = kitchen.KitchenPoseEnv(robot_noise_ratio=0.0, object_noise_ratio=0.0)
     target_position, target_quat = env.controller.forward(REST + np.array([0.2, 0.3, -0.2, 0.3, 0.2, -0.2, 0.3]))
-    start_position, _ = env.ee_pose()
-    assert np.linalg.norm(target_position - start_position) > 0.2  # a real move, 27 cm
     action = kitchen.to_action(target_position, target_quat, [0.02, 0.01])
+    for sim in (quiet, env):
+        sim.reset(seed=1)
+        assert np.linalg.norm(target_position - sim.ee_pose()[0]) > 0.2  # a real move, 27 cm
+        for _ in range(30):
+            sim.step(action)
+    position, quat = quiet.ee_pose()
+    assert np.linalg.norm(position - target_position) < 2e-3 and np.degrees(angle_between(quat, target_quat)) < 0.5
+    np.testing.assert_allclose(quiet.qpos[7:9], [0.02, 0.01], atol=2e-3)
+    poses = []
     for _ in range(30):
         env.step(action)
-    position, quat = env.ee_pose()
-    assert np.linalg.norm(position - target_position) < 2e-3 and np.degrees(angle_between(quat, target_quat)) < 0.5
+        poses.append(env.ee_pose())
+    errors = [np.linalg.norm(p - target_position) for p, _ in poses]
+    assert max(errors) < 0.015 and max(np.degrees(angle_between(q, target_quat)) for _, q in poses) < 3.0
+    assert np.linalg.norm(np.mean([p for p, _ in poses], 0) - target_position) < 3e-3
     np.testing.assert_allclose(env.qpos[7:9], [0.02, 0.01], atol=2e-3)
 
 
@@ -137,8 +149,10 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
     np.testing.assert_allclose(episodes[0][0][3], np.concatenate([obs0[3, :9], obs0[3, 18:39]]))
     position, quat, fingers = kitchen.from_action(episodes[0][1][2])  # step 2 commands the pose of step 3's joints
     p3, q3 = pose_of(c, obs0[3, :9])
-    np.testing.assert_allclose(position, p3, atol=1e-12), np.testing.assert_allclose(fingers, obs0[3, 7:9], atol=1e-12)
+    np.testing.assert_allclose(position, p3, atol=1e-12)
     assert angle_between(quat, q3) < 1e-9
+    assert env.dt == kitchen.CONTROL_DT == 0.08  # and the fingers where step 2's native action sent them
+    np.testing.assert_allclose(fingers, np.clip(obs0[2, 7:9] + 2 * rollouts[0][1][2, 7:9] * 0.08, 0, 0.04), atol=1e-12)
 
     # D4RL: the same two episodes flat, (N, 60) = joints, objects, goal; terminals and timeouts end them
     flat = np.concatenate([np.concatenate([o[:-1, :9], o[:-1, 18:39], np.zeros((5, 30))], 1) for o, _ in rollouts])
@@ -173,6 +187,55 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
         kitchen.load_demonstrations(tmp_path / "broken.hdf5")
     with pytest.raises(FileNotFoundError, match="python -m envs.experts.kitchen --out"):
         kitchen.load_demonstrations(tmp_path / "missing.hdf5")
+
+
+def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_next_frames_pose(tmp_path, env):
+    """Diffusion Policy's kitchen folder: observations_seq (N, T, 60) and actions_seq (N, T, 9) float32, existence_mask
+    (N, T) 1 on each row's real steps; the padding after them (NaN here) must never reach an observation or a label."""
+    rollouts = [joint_rollout(env, seed, steps) for seed, steps in ((3, 5), (4, 3))]
+    obs, actions = np.full((2, 7, 60), np.nan, np.float32), np.full((2, 7, 9), np.nan, np.float32)
+    mask = np.zeros((2, 7))
+    for i, (o, a) in enumerate(rollouts):
+        n = len(a)
+        obs[i, :n] = np.concatenate([o[:-1, :9], o[:-1, 18:39], np.zeros((n, 30))], 1)
+        actions[i, :n], mask[i, :n] = a, 1
+    folder = tmp_path / "kitchen"
+    folder.mkdir()
+    for name, value in zip(kitchen.DP_FILES, (obs, actions, mask)):
+        np.save(folder / name, value)
+    episodes = kitchen.load_demonstrations(folder)
+    assert [(o.shape, a.shape) for o, a in episodes] == [((5, 30), (5, 9)), ((3, 30), (3, 9))]
+    for (o, a), rows, native in zip(episodes, obs, actions):
+        n = len(o)
+        np.testing.assert_array_equal(o, rows[:n, :30].astype(np.float64))
+        for k in range(n):
+            joints = rows[min(k + 1, n - 1), :9].astype(np.float64)  # the next real frame; the last keeps its own
+            position, quat, fingers = kitchen.from_action(a[k])
+            p, q = pose_of(env.controller, joints)
+            np.testing.assert_allclose(position, p, atol=1e-12)
+            assert angle_between(quat, q) < 1e-9
+            sent = rows[k, 7:9].astype(np.float64) + 2 * native[k, 7:9].astype(np.float64) * 0.08  # the set point
+            np.testing.assert_allclose(fingers, np.clip(sent, 0, 0.04), atol=1e-12)
+    episode = kitchen.joint_episodes(folder)[1]
+    np.testing.assert_array_equal(episode.actions, actions[1, :3])
+    np.testing.assert_array_equal(episode.state, episodes[1][0])
+    assert episode.qvel is None
+
+    def broken(name, value, match):
+        np.save(folder / name, value)
+        with pytest.raises(ValueError, match=match):
+            kitchen.load_dp_arrays(folder)
+        np.save(folder / name, dict(zip(kitchen.DP_FILES, (obs, actions, mask)))[name])
+    broken("observations_seq.npy", obs[..., :59], r"observations_seq.npy: observations must be \(N, T, 60\), got "
+                                                   r"\(2, 7, 59\)")
+    broken("actions_seq.npy", actions[:, :6], r"actions_seq.npy: actions must be \(N, T, 9\) .*got \(2, 6, 9\)")
+    holed = mask.copy()
+    holed[0, 2] = 0
+    broken("existence_mask.npy", holed, r"existence_mask.npy: existence_mask row 0 is not one or more real steps")
+    broken("existence_mask.npy", mask[:, :6], r"existence_mask.npy: existence_mask must be \(N, T\)")
+    (folder / "actions_seq.npy").unlink()
+    with pytest.raises(ValueError, match=r"kitchen has no actions_seq.npy"):
+        kitchen.load_demonstrations(folder)
 
 
 @pytest.fixture(scope="module")
@@ -244,8 +307,13 @@ def test_evaluate_counts_each_episodes_subtasks_from_what_its_actions_did():
         return np.array(chunk)
 
     scores = kitchen.evaluate(replay, envs.load("kitchen").options(episodes=2))
-    assert scores == {"success": 50.0, "subtasks": (len(done0) + 1) / 2, "per_episode": [len(done0), 1],
+    shares = {f"p{k}": 100.0 if k == 1 else 50.0 if k <= len(done0) else 0.0 for k in range(1, 8)}  # DP's p_k, in %
+    assert scores == {"success": 50.0, "subtasks": (len(done0) + 1) / 2, **shares, "per_episode": [len(done0), 1],
                       "completed": [done0, done1]}
+    printed = kitchen.table("RMF-x1-hemi", [{"nfe": 1, **scores}]).splitlines()
+    assert printed[1].split("|")[1].split() == ["succ%", "p1", "p2", "p3", "tasks"]
+    assert printed[2].split("|")[1].split() == ["50.0", "100", "50", "50" if len(done0) >= 3 else "0",
+                                                f"{(len(done0) + 1) / 2:.2f}"]
     assert asked == [(2, 2, 30)] * (kitchen.EVAL_STEPS // kitchen.Ta)  # in lock step, 280 steps each
 
 
@@ -297,6 +365,8 @@ def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos, capsys):
         rows = json.loads((tmp_path / "results" / "table3_kitchen.json").read_text())["rows"]  # RESULTS.md's
         assert [(r["method"], r["nfe"], r["success"], r["subtasks"]) for r in rows] == [
             ("RFM-hemi", r["nfe"], r["success"], r["subtasks"]) for r in results]
+        for row, r in zip(rows, results):  # p_k: the share (%) of the episodes with at least k subtasks done
+            assert [row[f"p{k}"] for k in (1, 2, 3, 4)] == [100.0 * (r["per_episode"][0] >= k) for k in (1, 2, 3, 4)]
         return table
 
     out = run("-m", "benchmarks.kitchen_table", *command("1")).stdout
