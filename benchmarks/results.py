@@ -55,6 +55,7 @@ SECTIONS = {
     "can": ("Robomimic Can (not in the paper: the pipeline learns)", "python -m benchmarks.robomimic_table --task can"),
     "latency": ("Speed: one chunk's latency", "python -m benchmarks.latency"),
     "train_step": ("Speed: one training step", "python -m benchmarks.train_step"),
+    "eval_workers": ("Speed: evaluation in worker processes", "python -m benchmarks.eval_workers"),
 }
 
 
