@@ -1,14 +1,15 @@
 """Table II of the paper: spherical Push-T, coverage score (%) at NFE 1, 2, 5 and 10.
 
-    python -m benchmarks.pusht_table [--quick] [--seeds 0 1 2] [--jobs N] [--episodes 50] [--episodes-extra 500]
-                                     [--out runs/pusht_table] [--results results]
+    python -m benchmarks.pusht_table [--quick] [--seeds 0 1 2] [--one-seed rdp-eps rdp-x] [--jobs N]
+                                     [--episodes 50] [--episodes-extra 500] [--out runs/pusht_table] [--results results]
 
 Trains rdp-eps, rdp-x, rfmp, rmfp-v and rmfp-x1 with train.py (seeded; finished runs are kept and unfinished
 ones resume from their checkpoint) on Diffusion Policy's 206 human demonstrations, pusht_cchi_v7_replay.zarr
 (docs/usage.md says where to download it), where HUMAN_DATA finds them or --data names them, else on the
 scripted expert's (generated if missing, python -m envs.experts.pusht); evaluates every run with eval.py on the
 50 evaluation episodes and prints the table beside the paper's numbers, with our scripted expert's coverage
-score on the same episodes below. --seeds trains every method once per seed; the table gives the mean over them.
+score on the same episodes below. --seeds trains every method once per seed; the table gives the mean over them; --one-seed names methods trained at
+the first seed only.
 --episodes-extra N scores every run a second time, on N episodes (eval.py into the run's eval_<N>.json, kept once
 written), and prints that table with the standard error across episodes. Runs go to parallel processes of one
 torch thread each. Writes table.json to the output folder and the result file table2_pusht.json to --results
@@ -57,6 +58,8 @@ class Args:
     """demonstrations ('': the human ones at HUMAN_DATA if present, else the expert's, generated if missing)"""
     seeds: tuple[int, ...] = (0,)
     """training seeds: one run per seed and method; the table gives the mean over seeds"""
+    one_seed: tuple[str, ...] = ()
+    """methods trained at the first of --seeds only (their rows are that seed's)"""
     epochs: int = 0
     """epochs per run (0: the task's default, or a fifth of it with --quick)"""
     quick: bool = False
@@ -70,6 +73,17 @@ class Args:
     """parallel training processes (0: one per CPU core)"""
     results: str = run_files.DEFAULT_RESULTS
     """folder of the result file table2_pusht.json (benchmarks/results.py)"""
+
+
+def plan(args):
+    """{method: its training seeds} and the (method, seed) runs in the order they start, the slowest first."""
+    unknown = [m for m in args.one_seed if m not in args.methods]
+    if unknown:
+        raise SystemExit(f"--one-seed: {', '.join(unknown)} not among --methods ({', '.join(args.methods)})")
+    seeds_of = {m: args.seeds[:1] if m in args.one_seed else args.seeds for m in args.methods}
+    order = [(m, seed) for seed in args.seeds
+             for m in sorted(args.methods, key=lambda m: not m.startswith("rmfp")) if seed in seeds_of[m]]
+    return seeds_of, order
 
 
 def expert_ceiling(episodes):
@@ -104,11 +118,11 @@ def standard_error(per_seed_scores):
 
 def summarise(runs, methods, seeds):
     """{method: coverage (%) per NFE, the mean over seeds}, {method: [coverage per NFE, one list per seed]},
-    {method: standard error across episodes per NFE}."""
-    per_seed = {m: [[r["coverage"] for r in runs[m, s]["results"]] for s in seeds] for m in methods}
+    {method: standard error across episodes per NFE}; seeds: {method: its seeds}."""
+    per_seed = {m: [[r["coverage"] for r in runs[m, s]["results"]] for s in seeds[m]] for m in methods}
     table = {m: [statistics.fmean(column) for column in zip(*per_seed[m])] for m in methods}
-    errors = {m: [standard_error([runs[m, s]["results"][i]["per_episode"] for s in seeds]) for i in range(len(NFES))]
-              for m in methods}
+    errors = {m: [standard_error([runs[m, s]["results"][i]["per_episode"] for s in seeds[m]])
+                  for i in range(len(NFES))] for m in methods}
     return table, per_seed, errors
 
 
@@ -147,13 +161,15 @@ def record(args, argv, epochs, runs, summaries, ceiling, example, load):
         notes.append("s.e.: the standard error across the {episodes_extra} episodes of the second evaluation"
                      + (" (of the mean over seeds, their episode sets taken as independent)."
                         if len(args.seeds) > 1 else "."))
+    if args.one_seed and len(args.seeds) > 1:
+        notes.append(f"{', '.join(PAPER_NAMES.get(m, m) for m in args.one_seed)}: seed {args.seeds[0]} only.")
     return results.record(
         "table2_pusht", rows=rows, paper=paper, metrics=metrics, episodes=args.episodes,
         commands=[run_files.command_line("pusht_table", argv), *example], seeds=args.seeds, budget=budget,
         code=["envs/pusht.py", "envs/experts/pusht.py", "benchmarks/runs.py", "benchmarks/pusht_table.py"],
         timing=load.summary(), notes=notes, results=run_files.results_folder(args.results),
         extra={"expert": ceiling, "episodes_extra": args.episodes_extra or None, "epochs": epochs,
-               "human_demonstrations": human})
+               "human_demonstrations": human, "one_seed": list(args.one_seed) or None})
 
 
 def main(argv=None):
@@ -164,8 +180,7 @@ def main(argv=None):
     args.data = args.data or (HUMAN_DATA if (ROOT / HUMAN_DATA).exists() else pusht.DEFAULT_DATA)
     data = ROOT / args.data
     out = ROOT / args.out
-    order = [(m, seed) for seed in args.seeds
-             for m in sorted(args.methods, key=lambda m: not m.startswith("rmfp"))]  # the slowest runs first
+    seeds_of, order = plan(args)
 
     def options(m, seed):
         train = ["--task", "pusht", "--method", m, "--data", args.data, "--seed", seed, *extra]
@@ -185,7 +200,7 @@ def main(argv=None):
                 job = futures[future]
                 runs[job], times[label(*job)] = future.result()
                 print(f"[{i}/{len(order)}] {label(*job)} done ({time.time() - start:.0f} s)", flush=True)
-            summaries = [summarise(runs, args.methods, args.seeds)]
+            summaries = [summarise(runs, args.methods, seeds_of)]
             if args.episodes_extra:
                 name = f"eval_{args.episodes_extra}"
                 futures = {pool.submit(evaluate_again, options(*job)[0], name, NFES, args.episodes_extra): job
@@ -197,12 +212,14 @@ def main(argv=None):
                     times[label(*job)][f"{name}_s"] = seconds
                     print(f"[{i}/{len(order)}] {label(*job)} scored on {args.episodes_extra} episodes "
                           f"({time.time() - start:.0f} s)", flush=True)
-                summaries.append(summarise(again, args.methods, args.seeds))
+                summaries.append(summarise(again, args.methods, seeds_of))
         table, per_seed, _ = summaries[0]
         ceiling = expert_ceiling(args.episodes)
         steps = {m: runs[m, args.seeds[0]]["step"] for m in args.methods}
         seeds = (f"seed {args.seeds[0]}" if len(args.seeds) == 1
-                 else f"the mean over seeds {', '.join(map(str, args.seeds))}")
+                 else f"the mean over seeds {', '.join(map(str, args.seeds))}"
+                 + (f" ({', '.join(PAPER_NAMES.get(m, m) for m in args.one_seed)}: seed {args.seeds[0]} only)"
+                    if args.one_seed else ""))
         print(f"\nTable II, spherical Push-T, coverage (%) over {args.episodes} episodes, trained on {args.data}, "
               f"{epochs} epochs per run "
               f"({', '.join(f'{PAPER_NAMES.get(m, m)} {s} steps' for m, s in steps.items())}), {seeds} "

@@ -360,3 +360,24 @@ def test_train_then_eval_on_pusht_images(tmp_path, demos):
     results = json.loads((tmp_path / "eval.json").read_text())["results"]
     scores = results[0]["per_episode"]
     assert len(scores) == 2 and results[0]["coverage"] == pytest.approx(100 * np.mean(scores))
+
+
+def test_pusht_table_one_seed_methods_train_once_and_their_rows_are_that_seeds():
+    from benchmarks import pusht_table
+
+    args = pusht_table.Args(methods=("rdp-x", "rfmp", "rmfp-v"), seeds=(0, 1, 2), one_seed=("rdp-x",))
+    seeds_of, order = pusht_table.plan(args)
+    assert seeds_of == {"rdp-x": (0,), "rfmp": (0, 1, 2), "rmfp-v": (0, 1, 2)}
+    assert order == [("rmfp-v", 0), ("rdp-x", 0), ("rfmp", 0), ("rmfp-v", 1), ("rfmp", 1), ("rmfp-v", 2), ("rfmp", 2)]
+
+    def run(episodes):  # eval.py's results: at each of the four NFEs the episodes' scores (0..1) and their mean (%)
+        return {"results": [{"coverage": 100 * float(np.mean(episodes)), "per_episode": list(episodes)}] * 4}
+
+    runs = {("rdp-x", 0): run([0.2, 0.4]), ("rfmp", 0): run([1.0, 0.0]), ("rfmp", 1): run([0.5, 0.5]),
+            ("rfmp", 2): run([0.0, 0.0]), ("rdp-x", 1): run([1.0, 1.0])}  # a seed-1 rdp-x run on disk is not read
+    table, per_seed, errors = pusht_table.summarise(runs, ("rdp-x", "rfmp"), seeds_of)
+    assert table["rdp-x"] == pytest.approx([30.0] * 4) and table["rfmp"] == pytest.approx([100 / 3] * 4)
+    assert per_seed["rdp-x"] == [pytest.approx([30.0] * 4)] and len(per_seed["rfmp"]) == 3
+    assert errors["rdp-x"][0] == pytest.approx(100 * np.std([0.2, 0.4], ddof=1) / 2 ** 0.5)
+    with pytest.raises(SystemExit, match="--one-seed: rdp-eps not among --methods"):
+        pusht_table.plan(pusht_table.Args(methods=("rfmp",), one_seed=("rdp-eps",)))
