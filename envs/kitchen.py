@@ -35,7 +35,8 @@ Observations, To = 2 of them stacked: the state part of FrankaKitchen-v1's obser
 also hold, 30 numbers: the robot's 9 joint positions and the objects' 21 positions (the environment's
 observation without its velocities, or D4RL's without its goal). Chunks: Tp = 16 actions, the first
 Ta = 8 executed (the paper states no observation or horizons for this task: these are ours, as on Push-T).
-Evaluation: 50 episodes from seeds 100000 + i, 280 steps each (the registered limit).
+Evaluation: 50 episodes from seeds 100000 + i, 280 steps each (the registered limit), all in lock step, their
+simulators in RMFP_EVAL_WORKERS processes where that variable asks for them (envs/workers.py).
 
 Demonstrations: `load_minari` reads minari's `main_data.hdf5` (episode_N/{observations/observation,
 actions, rewards, terminations, truncations}); `load_d4rl` reads D4RL's flat kitchen hdf5 (observations
@@ -53,9 +54,10 @@ KitchenPoseEnv.step's info["native"] is the joint action it sent; reset_to start
 Exports: TASKS (the "kitchen" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, SUBTASKS, NOISE_RATIO, DP_FILES,
 CONTROL_DT, to_action, from_action, pin_quaternions, KitchenPoseEnv, state_observation, JointEpisode, finger_targets,
 pose_labels, joint_episodes, load_minari, load_d4rl, load_dp_arrays, load_demonstrations, episodes_to_arrays,
-training_data, subtask_shares, evaluate, table.
+training_data, subtask_shares, Episode, evaluate, table.
 """
 import collections
+import functools
 import pathlib
 
 import gymnasium
@@ -64,6 +66,7 @@ import torch
 
 import envs
 from envs.kitchen_control import FINGER_MAX, PoseController
+from envs.workers import rollouts
 from manifolds import Euclidean, Product, Sphere, pin_sign
 
 To, Tp, Ta = 2, 16, 8
@@ -355,26 +358,55 @@ def subtask_shares(counts):
     return {f"p{k}": float(100 * np.mean(counts >= k)) for k in range(1, len(SUBTASKS) + 1)}
 
 
-def evaluate(policy, options):
+class Episode:
+    """One evaluation episode in its own KitchenPoseEnv, as envs/workers.py runs it: reset(seed) -> the first
+    observation (30,); advance(poses (Ta, 9)) -> (the observation after each step, finished: `horizon` steps run);
+    result() -> the subtasks it completed, in order."""
+
+    def __init__(self, horizon):
+        self.horizon, self.env = horizon, KitchenPoseEnv(max_steps=horizon)
+
+    def reset(self, seed):
+        self.steps = 0
+        return self.env.reset(seed=seed)[0]
+
+    def advance(self, actions):
+        records = []
+        for action in actions:
+            records.append(self.env.step(action)[0])
+            self.steps += 1
+            if self.steps >= self.horizon:
+                return records, True
+        return records, False
+
+    def result(self):
+        return {"completed": list(self.env.completed)}
+
+    def close(self):
+        self.env.env.close()
+
+
+def _stack(histories):
+    """The live episodes' last To observations (B, To, 30), as the policy takes them."""
+    return np.stack([np.stack(history) for history in histories])
+
+
+def evaluate(policy, options, workers=None):
     """Roll the policy out on options.episodes (default 50) episodes from seeds 100000 + i, all in lock step, 280
     steps each: observe, ask for a chunk of Tp poses, execute its first Ta through the controller.
     Returns the success rate (%, >= 4 subtasks: p4), the mean number of subtasks (7 x Diffusion Policy's
-    mean_score), p1..p7 (subtask_shares), the per-episode counts and the subtasks each completed."""
-    from tqdm import tqdm
-
+    mean_score), p1..p7 (subtask_shares), the per-episode counts and the subtasks each completed.
+    The simulators run in `workers` processes (None: the environment variable RMFP_EVAL_WORKERS, default 0: in
+    this process; envs/workers.py), the policy in this one, its calls the same whatever the number: a seeded
+    policy gives the same per-episode results."""
     n = EVAL_EPISODES if options.episodes is None else options.episodes
     steps = EVAL_STEPS if options.horizon is None else options.horizon
-    sims = [KitchenPoseEnv(max_steps=steps) for _ in range(n)]
-    history = [[e.reset(seed=EVAL_SEED + i)[0]] * To for i, e in enumerate(sims)]
-    for _ in tqdm(range(0, steps, Ta), desc="kitchen rollouts", unit="chunk", leave=False):
-        chunk = policy(np.stack([np.stack(h[-To:]) for h in history]))  # (n, Tp, 9)
-        for i, env in enumerate(sims):
-            for action in chunk[i, :Ta]:
-                obs, *_ = env.step(action)
-                history[i].append(obs)
-    counts = np.array([len(e.completed) for e in sims])
+    results = rollouts(functools.partial(Episode, steps), [EVAL_SEED + i for i in range(n)], policy, _stack,
+                       action_horizon=Ta, horizon=steps, keep=To, batch=n, workers=workers, desc="kitchen rollouts")
+    completed = [r["completed"] for r in results]
+    counts = np.array([len(c) for c in completed])
     return {"success": float(100 * np.mean(counts >= SUCCESS_SUBTASKS)), "subtasks": float(counts.mean()),
-            **subtask_shares(counts), "per_episode": counts.tolist(), "completed": [e.completed for e in sims]}
+            **subtask_shares(counts), "per_episode": counts.tolist(), "completed": completed}
 
 
 def table(name, results):

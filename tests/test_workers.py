@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import envs
-from envs import robomimic, workers
+from envs import kitchen, robomimic, workers
 
 TA, TP, KEEP = 3, 5, 2
 
@@ -111,6 +111,27 @@ def test_lift_evaluation_with_workers_equals_the_serial_loop(monkeypatch):
     for mine, theirs in zip(parallel_calls, serial_calls, strict=True):
         np.testing.assert_array_equal(mine, theirs)
     assert not np.array_equal(serial_calls[1][0], serial_calls[1][1])  # the rows are distinct episodes
+    assert multiprocessing.active_children() == []
+
+
+def test_kitchen_evaluation_with_workers_equals_the_serial_loop(monkeypatch):
+    """kitchen.evaluate on three short episodes (two chunks), serially and over RMFP_EVAL_WORKERS=2 (2 + 1
+    episodes): the same scores, and the policy saw the same observation stacks (the seeds' noisy measurements of
+    the arm the poses moved) in the same order."""
+    options = envs.load("kitchen").options(episodes=3, horizon=2 * kitchen.Ta)
+    serial_calls, parallel_calls = [], []
+    serial = kitchen.evaluate(recording_policy(serial_calls, (kitchen.Tp, 9)), options)
+    started, start = [], workers._Process.__init__
+    monkeypatch.setattr(workers._Process, "__init__", lambda self, *a: started.append(a[1]) or start(self, *a))
+    monkeypatch.setenv(workers.VARIABLE, "2")
+    parallel = kitchen.evaluate(recording_policy(parallel_calls, (kitchen.Tp, 9)), options)
+    assert started == [0, 1]  # the simulators ran in two worker processes
+    assert parallel == serial and serial["per_episode"] == [0, 0, 0]
+    assert len(serial_calls) == 2 and serial_calls[0].shape == (3, kitchen.To, 30)
+    for mine, theirs in zip(parallel_calls, serial_calls, strict=True):
+        np.testing.assert_array_equal(mine, theirs)
+    assert not np.array_equal(serial_calls[0][0, -1], serial_calls[0][1, -1])  # each seed its own noise
+    assert np.abs(serial_calls[1][0, -1, :7] - serial_calls[0][0, -1, :7]).max() > 0.02  # the poses moved the arm
     assert multiprocessing.active_children() == []
 
 
