@@ -1,18 +1,20 @@
-"""Wall time of one robomimic evaluation with its simulators in this process and in worker processes, side by side.
+"""Wall time of one evaluation with its simulators in this process and in worker processes, side by side.
 
     python -m benchmarks.eval_workers [--task toolhang] [--episodes 4] [--workers 2] [--horizon H] [--repeats 2]
                                       [--results results]
+    python -m benchmarks.eval_workers --task kitchen --episodes 50
 
-The same evaluation (envs/robomimic.py's evaluate: --episodes episodes from the evaluation's seeds, in one batch
-of lock-step episodes when they fit in EVAL_BATCH) runs serially (workers=0, what RMFP_EVAL_WORKERS=0 gives) and
+The same evaluation (the task's evaluate: --episodes episodes from the evaluation's seeds; envs/robomimic.py's in
+one batch of lock-step episodes when they fit in EVAL_BATCH, envs/kitchen.py's all in one) runs serially (workers=0, what RMFP_EVAL_WORKERS=0 gives) and
 with --workers processes (envs/workers.py), the two alternating --repeats times, so that drift of the machine hits
 both alike; the medians and their ratio, the speed-up, are printed. Every run must give the same per-episode
 results (successes, steps, stages), or the script fails. The policy is the real Policy class at train.py's
 default network on the task's state observation, RMF-x1 at NFE 1 with random weights (seed 0) and its prior drawn
 from a generator seeded afresh for each run: its chunks fail the task, so each episode runs the whole horizon
-(--horizon, default the task's: 700 steps on Tool Hang), the costly case of an evaluation. A worker's start
-(a fresh interpreter's imports) counts in its run's time, as it does in eval.py's. Writes eval_workers.json to
---results (benchmarks/results.py).
+(--horizon, default the task's: 700 steps on Tool Hang, 280 on Kitchen), the costly case of an evaluation; on
+Kitchen its prior is uniform on S^3 (-uni: it needs no demonstrations). A worker's start (a fresh interpreter's
+imports) counts in its run's time, as it does in eval.py's. Writes eval_workers.json (Tool Hang) or
+eval_workers_<task>.json to --results (benchmarks/results.py).
 """
 import dataclasses
 import statistics
@@ -25,7 +27,7 @@ from tqdm import tqdm
 import cli
 import envs
 from benchmarks import results, runs as run_files
-from envs import robomimic
+from envs import kitchen, robomimic
 from manifolds import Power
 from policy import Normalizer, Policy, build_net, make_method
 from priors import make_prior
@@ -35,7 +37,7 @@ from train import NetArgs
 @dataclasses.dataclass
 class Args:
     task: str = "toolhang"
-    """the robomimic task: lift, can, toolhang or transport"""
+    """the task: lift, can, toolhang, transport (robomimic) or kitchen"""
     episodes: int = 4
     """evaluation episodes per run"""
     workers: int = 2
@@ -51,38 +53,53 @@ class Args:
     """folder of the result file eval_workers.json (benchmarks/results.py)"""
 
 
+def module_of(task):
+    """The env module whose evaluate runs the task."""
+    return kitchen if task == "kitchen" else robomimic
+
+
 def random_policy(task):
     """RMF-x1 with random weights (seed 0) on the task's state observation, train.py's default network."""
-    episode = robomimic.Episode(task, False, 1)
-    obs_dim = episode.reset(robomimic.EVAL_SEED)["state"].shape[0]
-    episode.close()
-    action = envs.load(task).action_manifold
-    method = make_method("rmfp-x1", Power(action, robomimic.Tp), 1.0, 1.0, [])
-    spec = {"action_dim": action.ambient_dim, "obs_dim": obs_dim, "obs_horizon": robomimic.To,
+    if task == "kitchen":
+        obs_dim = len(kitchen.STATE)
+    else:
+        episode = robomimic.Episode(task, False, 1)
+        obs_dim = episode.reset(robomimic.EVAL_SEED)["state"].shape[0]
+        episode.close()
+    module, action = module_of(task), envs.load(task).action_manifold
+    method = make_method("rmfp-x1", Power(action, module.Tp), 1.0, 1.0, [])
+    spec = {"action_dim": action.ambient_dim, "obs_dim": obs_dim, "obs_horizon": module.To,
             "n_times": method.n_times, **dataclasses.asdict(NetArgs())}
     torch.manual_seed(0)
-    return Policy(build_net(spec), method, make_prior(action, means=[]),
-                  Normalizer(torch.zeros(obs_dim), torch.ones(obs_dim)), robomimic.Tp)
+    return Policy(build_net(spec), method, make_prior(action, sphere="uni", means=[]),
+                  Normalizer(torch.zeros(obs_dim), torch.ones(obs_dim)), module.Tp)
 
 
 def timed_evaluation(task, policy, options, workers):
     """(seconds, scores) of one evaluation, the prior's generator seeded afresh."""
     generator = torch.Generator().manual_seed(0)
     start = time.perf_counter()
-    scores = robomimic.evaluate(task, lambda obs: policy(obs, 1, generator), options, workers=workers)
+
+    def chunks(obs):
+        return policy(obs, 1, generator)
+    if task == "kitchen":
+        scores = kitchen.evaluate(chunks, options, workers=workers)
+    else:
+        scores = robomimic.evaluate(task, chunks, options, workers=workers)
     return time.perf_counter() - start, scores
 
 
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     args = cli.parse(Args, argv, description=__doc__)
-    if args.task not in robomimic.ROBOSUITE:
-        raise ValueError(f"--task must be one of {', '.join(robomimic.ROBOSUITE)}, got {args.task!r}")
+    if args.task not in (*robomimic.ROBOSUITE, "kitchen"):
+        raise ValueError(f"--task must be one of {', '.join(robomimic.ROBOSUITE)} or kitchen, got {args.task!r}")
     if args.workers < 2 or args.repeats < 1:
         raise ValueError(f"--workers must be at least 2 and --repeats at least 1, got {args.workers}, {args.repeats}")
     torch.set_num_threads(args.threads)
     options = envs.load(args.task).options(episodes=args.episodes, horizon=args.horizon)
-    horizon = options.horizon or robomimic.ROBOSUITE[args.task]["horizon"]
+    horizon = options.horizon or (kitchen.EVAL_STEPS if args.task == "kitchen"
+                                  else robomimic.ROBOSUITE[args.task]["horizon"])
     kinds = {"serial": 0, f"{args.workers} workers": args.workers}
     with results.LoadSampler() as load:
         policy = random_policy(args.task)
@@ -107,11 +124,13 @@ def main(argv=None):
               "alternating")
     notes = [("{workers} worker processes ran the evaluation {speedup:.2f} times as fast as the serial loop, with "
               "the same per-episode results.")]
+    name = "eval_workers" if args.task == "toolhang" else f"eval_workers_{args.task}"
     path = results.record(
-        "eval_workers", rows=rows, metrics=[results.Metric("seconds", "seconds", ".1f"),
+        name, rows=rows, metrics=[results.Metric("seconds", "seconds", ".1f"),
                                             results.Metric("speedup", "speed-up", ".2f")],
         commands=[run_files.command_line("eval_workers", argv)], seeds=[0], budget=budget,
-        code=["envs/workers.py", "envs/robomimic.py", "benchmarks/eval_workers.py"], episodes=args.episodes,
+        code=["envs/workers.py", f"envs/{'kitchen' if args.task == 'kitchen' else 'robomimic'}.py", "benchmarks/eval_workers.py"],
+        episodes=args.episodes,
         timing=load.summary(), notes=notes, results=run_files.results_folder(args.results),
         extra={"task": args.task, "workers": args.workers, "horizon": horizon, "speedup": speedup,
                "scores": scores["serial"]})

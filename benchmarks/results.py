@@ -56,6 +56,8 @@ SECTIONS = {
     "latency": ("Speed: one chunk's latency", "python -m benchmarks.latency"),
     "train_step": ("Speed: one training step", "python -m benchmarks.train_step"),
     "eval_workers": ("Speed: evaluation in worker processes", "python -m benchmarks.eval_workers"),
+    "eval_workers_kitchen": ("Speed: Kitchen's evaluation in worker processes",
+                             "python -m benchmarks.eval_workers --task kitchen --episodes 50"),
 }
 
 
