@@ -1,11 +1,11 @@
 """Do the pose labels of joint-space kitchen demonstrations do what the joint actions did?
 
-    python -m benchmarks.kitchen_labels --data <file or folder> [--episodes N] [--labels next target ...]
-    python -m benchmarks.kitchen_labels --expert N [--labels ...]
+    python -m benchmarks.kitchen_labels --data <file or folder> [--episodes N] [--labels setpoint-step next ...]
+    python -m benchmarks.kitchen_labels --expert N [--labels ...] [--results results]
 
-Joint-space demonstrations (minari's, D4RL's, Diffusion Policy's arrays) are trained on as end-effector poses: each
-step's label is the pose that forward kinematics gives for the next observed joints (envs/kitchen.py,
-pose_labels). For each episode this replays, in FrankaKitchen-v1 from the episode's first observation,
+Joint-space demonstrations (minari's, D4RL's, Diffusion Policy's arrays) are trained on as end-effector poses
+(envs/kitchen.py, pose_labels): each step's label is the pose that forward kinematics gives for the step's measured
+joints moved by the change of the native set point since the step before. For each episode this replays, in FrankaKitchen-v1 from the episode's first observation,
 - the native joint actions (native replay): each step's set point is the recorded measurement plus the recorded
   velocity times dt, as when the file was recorded (the environment adds its actions to its own noisy joint
   measurement; the recorded one is put in its place), and
@@ -21,11 +21,12 @@ where it does not (D4RL's, Diffusion Policy's).
 native joint actions that KitchenPoseEnv sent for its poses (info["native"]) written with the observations in
 minari's layout to a temporary file (record_expert).
 
-Labels compared (--labels): next, the loaders' (the next observed joints' pose, the fingers' set point of the native
-action); next-fingers, the same with the next observed fingers; after-next, the pose of the joints two frames ahead
-with the loaders' fingers; target, the native action's set point for the arm too (the measured joints plus velocity x
-dt, as the environment computes it). On the expert's recording next gives the native replay's subtasks in 4/6
-episodes, next-fingers in 0/6 (its grasps slip); the figures: tests/test_kitchen_labels.py's docstring.
+Labels compared (--labels): setpoint-step, the loaders' (the measured joints plus the set point's change, the
+fingers' set point of the native action); next, the label before it (the next observed joints' pose, the same
+fingers); next-fingers, next with the next observed fingers; after-next, the pose of the joints two frames ahead
+with the loaders' fingers; target, the native action's set point for the arm too (the measured joints plus velocity
+x dt, as the environment computes it). The figures: tests/test_kitchen_labels.py's docstring. --expert writes the
+result file kitchen_labels.json to --results (benchmarks/results.py); --data prints only.
 
 Exports: LABELS, record_expert, native_replay, pose_replay, check, Args, main.
 """
@@ -41,21 +42,25 @@ from envs import kitchen
 from envs.kitchen_control import FINGER_MAX
 
 
-def _targets(env, episode):
-    """The native actions' set points (T, 9): FrankaKitchen-v1's q_measured + clip(2 a) dt, within its bounds."""
-    robot = env.kitchen.robot_env
-    velocity = np.clip(2 * np.clip(episode.actions, -1, 1), *robot.robot_vel_bound[:9].T)
-    return np.clip(episode.state[:len(episode.actions), :9] + velocity * robot.dt, *robot.robot_pos_bound[:9].T)
-
-
 def _poses(env, joints):
     poses = [env.controller.forward(q) for q in joints]
     return kitchen.to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]),
                              np.clip(joints[:, 7:9], 0, FINGER_MAX))
 
 
-def _next_fingers(env, episode):
+def _next(env, episode):
+    """The pose of the next observed joints (the last step of an episode without a final observation: its own),
+    the fingers' set point."""
+    joints = episode.state[:, :9]
+    following = joints[1:len(episode.actions) + 1]
+    following = np.concatenate([following, joints[len(following):len(episode.actions)]])
     labels = kitchen.pose_labels(env.controller, episode)
+    labels[:, :7] = _poses(env, following)[:, :7]
+    return labels
+
+
+def _next_fingers(env, episode):
+    labels = _next(env, episode)
     following = np.minimum(np.arange(len(episode.actions)) + 1, len(episode.state) - 1)
     labels[:, 7:9] = 2 * episode.state[following, 7:9] / FINGER_MAX - 1  # to_action's finger coordinates
     return labels
@@ -69,10 +74,11 @@ def _after_next(env, episode):
 
 
 LABELS = {  # name -> (KitchenPoseEnv, JointEpisode) -> labels (T, 9) on A
-    "next": lambda env, episode: kitchen.pose_labels(env.controller, episode),
+    "setpoint-step": lambda env, episode: kitchen.pose_labels(env.controller, episode),
+    "next": _next,
     "next-fingers": _next_fingers,
     "after-next": _after_next,
-    "target": lambda env, episode: _poses(env, _targets(env, episode)),
+    "target": lambda env, episode: _poses(env, kitchen.native_setpoints(episode)),
 }
 
 
@@ -122,7 +128,7 @@ def pose_replay(env, episode, labels, seed):
     return list(env.completed), np.array(hands)
 
 
-def check(path, episodes=0, labels=("next",), noise=kitchen.NOISE_RATIO, progress=False):
+def check(path, episodes=0, labels=("setpoint-step",), noise=kitchen.NOISE_RATIO, progress=False):
     """Both replays of the first `episodes` (0: all) episodes at path, observation noise ratio `noise`:
     {label: [{"native", "pose": subtasks, "agree": bool, "hand_mean_mm", "hand_max_mm"} per episode]}."""
     from tqdm import tqdm
@@ -156,25 +162,30 @@ class Args:
     """joint-space demonstrations: a minari or D4RL hdf5 file, or Diffusion Policy's folder"""
     episodes: int = 0
     """episodes to check, the first ones (0: all)"""
-    labels: tuple[str, ...] = ("next",)
-    """labels to replay: next (the loaders'), next-fingers, after-next, target"""
+    labels: tuple[str, ...] = ("setpoint-step",)
+    """labels to replay: setpoint-step (the loaders'), next, next-fingers, after-next, target"""
     noise: float = kitchen.NOISE_RATIO
     """observation noise ratio of both replays (robot and objects; 0.1 is the evaluation's)"""
     expert: int = 0
     """check the scripted expert's joint-space recording of this many episodes (seeds 0 ..) instead of --data"""
+    results: str = "results"
+    """folder of the result file kitchen_labels.json, written for --expert (benchmarks/results.py)"""
 
 
 def main(argv=None):
     import cli
 
-    args = cli.parse(Args, sys.argv[1:] if argv is None else argv, description=__doc__)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = cli.parse(Args, argv, description=__doc__)
     unknown = set(args.labels) - set(LABELS)
     if unknown:
         raise ValueError(f"unknown labels {sorted(unknown)}; known: {', '.join(LABELS)}")
     if not args.data and not args.expert:
         raise ValueError("give --data (joint-space demonstrations) or --expert N (the expert's own, recorded here)")
+    from benchmarks import results, runs as run_files
+
     start = time.time()
-    with tempfile.TemporaryDirectory() as folder:
+    with results.LoadSampler() as load, tempfile.TemporaryDirectory() as folder:
         data = args.data
         if args.expert:
             data = pathlib.Path(folder) / "expert_joint_space.hdf5"
@@ -185,8 +196,31 @@ def main(argv=None):
             if not r["agree"]:
                 print(f"  {label} episode {e}: native {r['native']}, pose {r['pose']}")
         print(_summary(label, rows))
+    episodes = len(next(iter(report.values())))
     source = "the expert's joint-space recording" if args.expert else args.data
-    print(f"{len(next(iter(report.values())))} episodes of {source} in {time.time() - start:.0f} s")
+    print(f"{episodes} episodes of {source} in {time.time() - start:.0f} s")
+    if args.expert:
+        rows = [{"method": label, "nfe": None, "agree": 100 * float(np.mean([r["agree"] for r in rows])),
+                 "agreed": int(sum(r["agree"] for r in rows)),
+                 "hand_mean_mm": float(np.mean([r["hand_mean_mm"] for r in rows])),
+                 "hand_max_mm": float(max(r["hand_max_mm"] for r in rows)),
+                 "misses": [{"episode": e, "native": r["native"], "pose": r["pose"]}
+                            for e, r in enumerate(rows) if not r["agree"]]} for label, rows in report.items()]
+        budget = (f"the expert's joint-space recording from seeds 0-{args.expert - 1}, both replays at observation "
+                  f"noise {args.noise}")
+        notes = ["agree: the share of episodes whose pose replay completes the native replay's subtasks; hand: the "
+                 "distance of the pose replay's end_effector site from the native replay's after each step, its mean "
+                 "over steps averaged over episodes, and its largest."]
+        path = results.record(
+            "kitchen_labels", rows=rows, metrics=[results.Metric("agreed", "episodes agreeing", "d"),
+                                                  results.Metric("agree", "agree %", ".0f"),
+                                                  results.Metric("hand_mean_mm", "hand mean mm", ".1f"),
+                                                  results.Metric("hand_max_mm", "hand max mm", ".0f")],
+            commands=[run_files.command_line("kitchen_labels", argv)], seeds=list(range(args.expert)),
+            budget=budget, code=["envs/kitchen.py", "envs/kitchen_control.py", "envs/experts/kitchen.py",
+                                 "benchmarks/kitchen_labels.py"], episodes=episodes, timing=load.summary(),
+            notes=notes, results=run_files.results_folder(args.results))
+        print(f"written: {path}")
 
 
 if __name__ == "__main__":

@@ -42,18 +42,22 @@ Demonstrations: `load_minari` reads minari's `main_data.hdf5` (episode_N/{observ
 actions, rewards, terminations, truncations}); `load_d4rl` reads D4RL's flat kitchen hdf5 (observations
 (N, 60), actions (N, 9), terminals, and timeouts where present); `load_dp_arrays` reads Diffusion Policy's low-dim
 kitchen folder (DP_FILES); `load_demonstrations` picks by the path. All three hold joint space (`joint_episodes`:
-observed states, native joint actions) and make each step's action the end-effector pose that forward kinematics
-gives for the next step's joints, with the fingers' set point of the step's native action (`pose_labels`).
-`python -m benchmarks.kitchen_labels` checks that these labels, replayed through the controller, complete the
-subtasks that the joint actions do: on the seven-subtask expert's own recording (--expert 10), 7/10 episodes,
-the three misses each a microwave (an earlier expert version: 4/6; with the next frame's fingers as the label, 0/6).
+observed states, native joint actions) and make each step's action an end-effector pose (`pose_labels`): forward
+kinematics of the step's measured joints moved by the change of the native set point since the step before
+(`native_setpoints`: the measurement plus 2 a dt, as the environment computes it), with the fingers' set point.
+The pose controller adds each step's IK step to its own set point, so these labels make it send the recorded set
+points again; the pose of the next observed joints, the label before, trails them by the controller's lag and by
+the push a contact needs. `python -m benchmarks.kitchen_labels` checks that the labels, replayed through the
+controller, complete the subtasks that the joint actions do: on the seven-subtask expert's own recording
+(--expert 20), 20/20 episodes, against 15/20 for the next frame's pose (its misses three microwaves, a hinge door
+and a light switch).
 `python -m envs.experts.kitchen` generates our own, written in the same minari layout with the commanded poses as
 actions; the default --data, data/kitchen_expert.hdf5, is recorded on first use.
 KitchenPoseEnv.step's info["native"] is the joint action it sent; reset_to starts an episode from a recorded state.
 
 Exports: TASKS (the "kitchen" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, SUBTASKS, NOISE_RATIO, DP_FILES,
-CONTROL_DT, to_action, from_action, pin_quaternions, KitchenPoseEnv, state_observation, JointEpisode, finger_targets,
-pose_labels, joint_episodes, load_minari, load_d4rl, load_dp_arrays, load_demonstrations, episodes_to_arrays,
+CONTROL_DT, ROBOT_POS_BOUND, to_action, from_action, pin_quaternions, KitchenPoseEnv, state_observation, JointEpisode,
+native_setpoints, finger_targets, pose_labels, joint_episodes, load_minari, load_d4rl, load_dp_arrays, load_demonstrations, episodes_to_arrays,
 training_data, subtask_shares, Episode, evaluate, table.
 """
 import collections
@@ -83,6 +87,8 @@ VELOCITY = np.r_[9:18, 39:59]  # and their velocities
 KETTLE_QUAT = np.s_[26:30]  # the kettle's free-joint quaternion in qpos
 DP_FILES = ("observations_seq.npy", "actions_seq.npy", "existence_mask.npy")
 CONTROL_DT = 0.08  # s: FrankaKitchen-v1's control step (40 x 2 ms), over which a native action's velocity acts
+ROBOT_POS_BOUND = np.array([[-2.9, 2.9], [-1.8, 1.8], [-2.9, 2.9], [-3.1, 0.0], [-2.9, 2.9], [0.0, 3.8], [-2.9, 2.9],
+                            [0.0, 0.04], [0.0, 0.04]])  # FrankaKitchen-v1's robot_pos_bound: it clips set points there
 
 
 def to_action(position, quaternion, fingers):
@@ -176,22 +182,29 @@ JointEpisode.__doc__ = """A joint-space demonstration: state (L, 30) the observe
 has none. L = T + 1 where the file holds the observation after the last action (minari's), else L = T."""
 
 
+def native_setpoints(episode):
+    """The joint set points (T, 9) of a JointEpisode's native actions, as FrankaKitchen-v1 (and D4RL's env)
+    computes them: the measured joints plus 2 a x 0.08 s, within ROBOT_POS_BOUND (its velocity bound, 10 rad/s,
+    never binds: 2 a is at most 2)."""
+    velocity = 2 * np.clip(episode.actions, -1, 1)
+    return np.clip(episode.state[:len(episode.actions), :9] + velocity * CONTROL_DT, *ROBOT_POS_BOUND.T)
+
+
 def finger_targets(episode):
-    """The fingers' set points (T, 2) of a JointEpisode's native actions, as FrankaKitchen-v1 (and D4RL's env)
-    computes them: the measured fingers plus 2 a x 0.08 s, within [0, 0.04] m."""
-    velocity = 2 * np.clip(episode.actions[:, 7:9], -1, 1)
-    return np.clip(episode.state[:len(episode.actions), 7:9] + velocity * CONTROL_DT, 0, FINGER_MAX)
+    """The fingers' set points (T, 2) of a JointEpisode's native actions (native_setpoints), within [0, 0.04] m."""
+    return native_setpoints(episode)[:, 7:9]
 
 
 def pose_labels(controller, episode):
-    """A JointEpisode's actions (T, 9) on A: each step's label is the site pose of the next observed joints (the
-    last step of an episode without a final observation keeps its own) and the fingers' set point of its native
-    action (finger_targets: where the fingers were sent, which keeps a grasp's squeeze; where they got to does not)."""
-    joints = episode.state[:, :9]
-    following = joints[1:len(episode.actions) + 1]
-    following = np.concatenate([following, joints[len(following):len(episode.actions)]])
-    poses = [controller.forward(q) for q in following]
-    return to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]), finger_targets(episode))
+    """A JointEpisode's actions (T, 9) on A. Each step's arm label is the site pose of the step's measured joints
+    moved by the change of the native set point since the step before (the first step's: the set point itself),
+    q_k + (c_k - c_(k-1)): PoseController.native_action adds the IK step IK(label) - q_k to its last set point, so
+    replayed from the same measurements it sends c_k again. The fingers' label is their set point (where the
+    fingers were sent, which keeps a grasp's squeeze; where they got to does not)."""
+    measured, setpoints = episode.state[:len(episode.actions), :9], native_setpoints(episode)
+    joints = measured + setpoints - np.concatenate([measured[:1], setpoints[:-1]])
+    poses = [controller.forward(q) for q in joints]
+    return to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]), setpoints[:, 7:9])
 
 
 def _controller():

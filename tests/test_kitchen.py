@@ -147,12 +147,16 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
     assert len(episodes) == 2 and episodes[0][0].shape == (5, 30) and episodes[0][1].shape == (5, 9)
     obs0 = rollouts[0][0]
     np.testing.assert_allclose(episodes[0][0][3], np.concatenate([obs0[3, :9], obs0[3, 18:39]]))
-    position, quat, fingers = kitchen.from_action(episodes[0][1][2])  # step 2 commands the pose of step 3's joints
-    p3, q3 = pose_of(c, obs0[3, :9])
-    np.testing.assert_allclose(position, p3, atol=1e-12)
-    assert angle_between(quat, q3) < 1e-9
-    assert env.dt == kitchen.CONTROL_DT == 0.08  # and the fingers where step 2's native action sent them
-    np.testing.assert_allclose(fingers, np.clip(obs0[2, 7:9] + 2 * rollouts[0][1][2, 7:9] * 0.08, 0, 0.04), atol=1e-12)
+    assert env.dt == kitchen.CONTROL_DT == 0.08
+
+    def setpoint(k):  # where FrankaKitchen-v1 sent the actuators at step k: measured + 2 a dt, within its bounds
+        return np.clip(obs0[k, :9] + 2 * rollouts[0][1][k] * 0.08, *kitchen.ROBOT_POS_BOUND.T)
+    for k, joints in ((0, setpoint(0)), (2, obs0[2, :9] + setpoint(2) - setpoint(1))):  # step 0: its set point
+        position, quat, fingers = kitchen.from_action(episodes[0][1][k])  # the measured joints + the set point's step
+        p, q = pose_of(c, joints)
+        np.testing.assert_allclose(position, p, atol=1e-12)
+        assert angle_between(quat, q) < 1e-9
+        np.testing.assert_allclose(fingers, np.clip(setpoint(k)[7:9], 0, 0.04), atol=1e-12)  # the fingers' set point
 
     # D4RL: the same two episodes flat, (N, 60) = joints, objects, goal; terminals and timeouts end them
     flat = np.concatenate([np.concatenate([o[:-1, :9], o[:-1, 18:39], np.zeros((5, 30))], 1) for o, _ in rollouts])
@@ -162,7 +166,7 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
     d4rl = kitchen.load_demonstrations(tmp_path / "kitchen_d4rl.hdf5")
     assert [len(o) for o, _ in d4rl] == [5, 5]
     np.testing.assert_allclose(d4rl[1][0], episodes[1][0])
-    np.testing.assert_allclose(d4rl[1][1][:4], episodes[1][1][:4], atol=1e-12)  # the last step keeps its own pose
+    np.testing.assert_allclose(d4rl[1][1], episodes[1][1], atol=1e-12)  # no label needs the final observation
     obs, actions, ends = kitchen.episodes_to_arrays(d4rl)
     assert obs.shape == (10, 30) and list(ends) == [5, 10]
     _, mean = kitchen.pin_quaternions(actions[:, 3:7])
@@ -189,7 +193,7 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
         kitchen.load_demonstrations(tmp_path / "missing.hdf5")
 
 
-def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_next_frames_pose(tmp_path, env):
+def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_set_points_step(tmp_path, env):
     """Diffusion Policy's kitchen folder: observations_seq (N, T, 60) and actions_seq (N, T, 9) float32, existence_mask
     (N, T) 1 on each row's real steps; the padding after them (NaN here) must never reach an observation or a label."""
     rollouts = [joint_rollout(env, seed, steps) for seed, steps in ((3, 5), (4, 3))]
@@ -208,14 +212,15 @@ def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_next_f
     for (o, a), rows, native in zip(episodes, obs, actions):
         n = len(o)
         np.testing.assert_array_equal(o, rows[:n, :30].astype(np.float64))
+        sent = np.clip(rows[:n, :9].astype(np.float64) + 2 * native[:n].astype(np.float64) * 0.08,
+                       *kitchen.ROBOT_POS_BOUND.T)  # the real steps' set points
         for k in range(n):
-            joints = rows[min(k + 1, n - 1), :9].astype(np.float64)  # the next real frame; the last keeps its own
+            joints = rows[k, :9].astype(np.float64) + sent[k] - (sent[k - 1] if k else rows[0, :9])
             position, quat, fingers = kitchen.from_action(a[k])
             p, q = pose_of(env.controller, joints)
             np.testing.assert_allclose(position, p, atol=1e-12)
             assert angle_between(quat, q) < 1e-9
-            sent = rows[k, 7:9].astype(np.float64) + 2 * native[k, 7:9].astype(np.float64) * 0.08  # the set point
-            np.testing.assert_allclose(fingers, np.clip(sent, 0, 0.04), atol=1e-12)
+            np.testing.assert_allclose(fingers, np.clip(sent[k, 7:9], 0, 0.04), atol=1e-12)
     episode = kitchen.joint_episodes(folder)[1]
     np.testing.assert_array_equal(episode.actions, actions[1, :3])
     np.testing.assert_array_equal(episode.state, episodes[1][0])
