@@ -229,7 +229,8 @@ def section(name, data, root=None):
               + (f"; wall time {timing['wall_s'] / 60:.1f} min" if timing.get("wall_s") else "")
               + (f", load average {load['min']:.1f}–{load['max']:.1f} (mean {load['mean']:.1f})" if load else ""),
               "", "Ours" + (", the paper's in brackets" if data.get("paper") else "") +
-              (" (mean ± standard deviation over the training seeds)" if len(data["seeds"]) > 1 else "") + ":", "",
+              (" (mean ± standard deviation over the training seeds)" if len(data["seeds"]) > 1 and any(
+                  key.endswith("_seeds") for row in data["rows"] for key in row) else "") + ":", "",
               table(data), ""]
     if data.get("figure"):
         lines += [f"![{title}]({data['figure']})", ""]

@@ -49,8 +49,8 @@ The pose controller adds each step's IK step to its own set point, so these labe
 points again; the pose of the next observed joints, the label before, trails them by the controller's lag and by
 the push a contact needs. `python -m benchmarks.kitchen_labels` checks that the labels, replayed through the
 controller, complete the subtasks that the joint actions do: on the seven-subtask expert's own recording
-(--expert 20), 20/20 episodes, against 15/20 for the next frame's pose (its misses three microwaves, a hinge door
-and a light switch).
+(--expert 40, results/kitchen_labels.json), 39/40 episodes (the miss: a kettle), against 26/40 for the next frame's
+pose (its misses microwaves, hinge doors, kettles, a light switch).
 `python -m envs.experts.kitchen` generates our own, written in the same minari layout with the commanded poses as
 actions; the default --data, data/kitchen_expert.hdf5, is recorded on first use.
 KitchenPoseEnv.step's info["native"] is the joint action it sent; reset_to starts an episode from a recorded state.

@@ -8,8 +8,9 @@ Measured at the evaluation's noise (0.1) on the seven-subtask expert, python -m 
 moved by the set point's change) completed the native replay's subtasks in 20/20 episodes, the hand 6.7 mm from the
 native replay's on average (220 mm at most, a transient); the next frame's pose (next, the label before) in 15/20,
 23.2 mm, its misses three microwaves, a hinge door and a light switch: the controller runs about a step behind its
-commands, and a label of where the hand got to holds none of the lead by which the expert's commands pushed. The
-result file results/kitchen_labels.json holds the default recording's 40 episodes. Earlier figures, on earlier
+commands, and a label of where the hand got to holds none of the lead by which the expert's commands pushed. On the
+default recording's 40 episodes (--expert 40, results/kitchen_labels.json, 1931 s at a third of a core): 39/40
+against 26/40, 6.9 against 23.5 mm. Earlier figures, on earlier
 versions of the expert: next 7/10 and 4/6 (every miss a microwave or the kettle); the next frame's fingers instead
 of their set point 0/6 (the handle holds the fingers apart, so the fingers' position commands no squeeze); the arm's
 set point itself (target) 0/6, 34 mm: it carries the controller's integrated sag compensation, which the
