@@ -46,6 +46,7 @@ SECTIONS = {
     "pusht_budget": ("Push-T against the training budget", "python -m benchmarks.pusht_budget"),
     "pusht_ablation": ("Push-T: what moves RMF's one-NFE entries", "python -m benchmarks.pusht_ablation"),
     "table3_kitchen": ("Table III: Franka Kitchen", "python -m benchmarks.kitchen_table"),
+    "kitchen_budget": ("Franka Kitchen against the training budget", "python -m benchmarks.kitchen_budget"),
     "kitchen_labels": ("Kitchen: pose labels of joint-space demonstrations, replayed",
                        "python -m benchmarks.kitchen_labels --expert 40 --labels setpoint-step next"),
     "table4_toolhang": ("Table IV: Robomimic Tool Hang", "python -m benchmarks.robomimic_table --task toolhang"),

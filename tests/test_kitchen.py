@@ -394,6 +394,32 @@ def test_kitchen_table_benchmark_runs_end_to_end(tmp_path, demos, capsys):
     assert table["table"]["rfmp-hemi"] == [100.0, 0.0] and table["subtasks"]["rfmp-hemi"] == [5.0, 2.0]
 
 
+def test_kitchen_budget_reuses_table_iii_at_its_budget_and_trains_the_others(tmp_path, demos):
+    """The curve's point at Table III's budget is that run (not trained or evaluated again); another budget is its
+    own run; each row holds its run's scores."""
+    common = ["--data", str(demos[0]), "--episodes", "1", "--results", str(tmp_path / "results")]
+    run("-m", "benchmarks.kitchen_table", "--out", str(tmp_path / "table"), "--methods", "rfmp", "--priors", "hemi",
+        "--epochs", "1", "--expert-episodes", "0", *common, "--", *TINY, "--max-steps", "2")
+    kept = tmp_path / "table" / "rfmp-hemi-seed0" / "eval.json"
+    written = kept.stat().st_mtime_ns
+    out = run("-m", "benchmarks.kitchen_budget", "--runs", "rfmp-hemi", "--epochs", "1", "2", "--jobs", "1",
+              "--table", str(tmp_path / "table"), "--out", str(tmp_path / "budget"), *common,
+              "--", *TINY, "--max-steps", "2").stdout
+    assert kept.stat().st_mtime_ns == written and "(20.6)" not in out and "20.6" in out  # the paper's row beside
+    assert [p.name for p in (tmp_path / "budget").iterdir() if p.is_dir()] == ["rfmp-hemi-e2-seed0"]
+    other = json.loads((tmp_path / "budget" / "rfmp-hemi-e2-seed0" / "eval.json").read_text())
+    assert other["config"]["epochs"] == 2 and other["config"]["prior"] == "hemi"
+    rows = json.loads((tmp_path / "results" / "kitchen_budget.json").read_text())["rows"]
+    for epochs, scores in ((1, json.loads(kept.read_text())), (2, other)):
+        mine = [r for r in rows if r["epochs"] == epochs]
+        assert [(r["nfe"], r["success"], r["subtasks"]) for r in mine] == [
+            (e["nfe"], e["success"], e["subtasks"]) for e in scores["results"]]
+    assert (tmp_path / "budget" / "budget.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(SystemExit, match="--runs: unknown row 'rfmp-flat'"):
+        from benchmarks import kitchen_budget
+        kitchen_budget.method_and_prior("rfmp-flat")
+
+
 def test_eval_picks_the_newest_checkpoint_of_the_task(tmp_path, monkeypatch):
     import eval as evaluation
 
