@@ -25,6 +25,7 @@ import json
 import os
 import pathlib
 import platform
+import re
 import statistics
 import subprocess
 import sys
@@ -212,6 +213,23 @@ def table(data):
     return "\n".join(lines)
 
 
+OUTSIDE_PATH = re.compile(r"(?<![\w.-])(?:\.\./|/)[^\s;,]*")
+
+
+def shown_path(text, root=None):
+    """Text with every path outside the repository (a relative one that climbs out of it, or an absolute one
+    elsewhere) shown as <elsewhere>/NAME: the page names a file, never where it lay on the machine that measured."""
+    root = pathlib.Path(root or ROOT).resolve()
+
+    def replace(match):
+        path = match.group(0)
+        resolved = pathlib.Path(path if path.startswith("/") else root / path).resolve()
+        if resolved == root or resolved.is_relative_to(root):
+            return path
+        return f"<elsewhere>/{pathlib.PurePath(path).name}"
+    return OUTSIDE_PATH.sub(replace, text)
+
+
 def section(name, data, root=None):
     title = SECTIONS.get(name, (data.get("title", name),))[0]
     changed = changed_files(data["code"], root)
@@ -223,8 +241,11 @@ def section(name, data, root=None):
         lines += ["**Measured on uncommitted changes** to the files below (the commit does not hold them).", ""]
     timing = data.get("timing") or {}
     load = timing.get("load_average")
-    lines += ["Commands:", "", "```", *data["commands"], "```", "",
-              f"- commit `{data['commit']}`; seeds {', '.join(map(str, data['seeds']))}; budget: {data['budget']}"
+    commands, budget = [shown_path(c, root) for c in data["commands"]], shown_path(data["budget"], root)
+    lines += ["Commands:", "", "```", *commands, "```", "",
+              *(["(<elsewhere>/NAME: a file outside the repository; docs/usage.md says where to download it.)", ""]
+                if "<elsewhere>/" in "".join(commands) + budget else []),
+              f"- commit `{data['commit']}`; seeds {', '.join(map(str, data['seeds']))}; budget: {budget}"
               + (f"; {data['episodes']} episodes per score" if data.get("episodes") else ""),
               f"- {data['machine']['cpus']} CPUs ({data['machine']['processor']}), torch {data['machine']['torch']}"
               + (f"; wall time {timing['wall_s'] / 60:.1f} min" if timing.get("wall_s") else "")

@@ -72,3 +72,13 @@ def test_a_section_whose_code_changed_is_marked_stale_with_the_files(tmp_path, m
 def test_a_note_that_names_a_missing_figure_fails_when_it_is_recorded(tmp_path, monkeypatch):
     with pytest.raises(KeyError):
         written(tmp_path, monkeypatch, notes=["{no_such_value}"])
+
+
+def test_paths_outside_the_repository_are_shown_by_their_name():
+    root = results.ROOT
+    line = (f"python train.py --data ../shared/data/pusht/x.zarr --out runs/a --results {root / 'results'} "
+            "--json /tmp/elsewhere/e.json; demonstrations ../shared/d.hdf5, data/kitchen_expert.hdf5")
+    assert results.shown_path(line) == (f"python train.py --data <elsewhere>/x.zarr --out runs/a --results "
+                                        f"{root / 'results'} --json <elsewhere>/e.json; demonstrations <elsewhere>/d.hdf5, "
+                                        "data/kitchen_expert.hdf5")
+    assert results.shown_path("python -m benchmarks.lasa_table --jobs 2") == "python -m benchmarks.lasa_table --jobs 2"
