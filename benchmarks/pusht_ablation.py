@@ -1,15 +1,17 @@
 """What moves RMF's one-NFE entries on spherical Push-T: small ablations scored on 500 episodes.
 
     python -m benchmarks.pusht_ablation [--arms x1 x1-hemi v v-hemi ...] [--seeds 0] [--jobs 2]
-                                        [--table runs/pusht_table] [--out runs/pusht_ablation] [--results results]
+                                        [--table runs/pusht_table] [--budget runs/pusht_budget]
+                                        [--out runs/pusht_ablation] [--results results]
                                         [--epochs E] [--episodes 50] [--episodes-extra 500] [-- train.py options]
 
 Each arm is one train.py run of RMF-x1 or RMF-v on the human demonstrations (where benchmarks/pusht_table.py finds
 them) at the task's default budget, with one option changed (ARMS: the prior, its scale, the pole weight on the
 velocity head, lambda_semi, the budget), scored as `pusht_table --episodes-extra 500` scores its runs: eval.py
 on the protocol's 50 episodes at NFE 1, 2, 5 and 10, then on 500 (the standard error across episodes a third of
-50's). The arms that change nothing ("x1", "v") are Table II's runs of that seed in --table's folder (the same
-train.py and eval.py commands): trained once, shared by both scripts.
+50's). The arms that change nothing ("x1", "v") are Table II's runs of that seed in --table's folder, and the
+-longer arms are the Push-T budget curve's runs at that budget in --budget's folder (the same train.py and eval.py
+commands): trained once, shared by the scripts.
 Runs are seeded and resumable (finished runs are kept), in parallel processes of one torch thread each. Prints
 coverage at each NFE on 500 episodes with its standard error, and writes ablation.json to --out and the result
 file pusht_ablation.json to --results (benchmarks/results.py). The pole weight's eps and the endpoint head's
@@ -65,6 +67,8 @@ class Args:
     """parallel runs (0: one per CPU core)"""
     table: str = "runs/pusht_table"
     """pusht_table.py's output folder, where the arms that change nothing are Table II's runs"""
+    budget: str = "runs/pusht_budget"
+    """pusht_budget.py's output folder, where the -longer arms are the budget curve's runs at their epochs"""
     out: str = "runs/pusht_ablation"
     """folder of the other arms' runs and ablation.json"""
     results: str = run_files.DEFAULT_RESULTS
@@ -77,8 +81,12 @@ def run_options(args, arm, seed, extra=()):
     epochs = args.epochs or pusht.EPOCHS
     longer = arm.endswith("-longer")
     epochs = round(LONGER * epochs) if longer else epochs
-    shared = not options and not longer
-    folder = ROOT / args.table / f"{method}-seed{seed}" if shared else ROOT / args.out / f"{arm}-seed{seed}"
+    if longer:  # pusht_budget.py's folder for this method, budget and seed
+        folder = ROOT / args.budget / f"{method}-e{epochs}-seed{seed}"
+    elif not options:  # pusht_table.py's
+        folder = ROOT / args.table / f"{method}-seed{seed}"
+    else:
+        folder = ROOT / args.out / f"{arm}-seed{seed}"
     train = ["--task", "pusht", "--method", method, "--data", args.data, "--seed", seed, *extra, *options]
     return folder, train, ["--nfe", *NFES, "--episodes", args.episodes], epochs
 

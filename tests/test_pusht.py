@@ -327,12 +327,13 @@ def test_pusht_ablation_runs_its_arms_and_shares_table_runs(tmp_path, demos):
     assert "x1-hemi" in out and "(2 episodes in brackets)" in out
 
 
-def test_pusht_ablation_longer_arms_train_longer_in_their_own_folder():
+def test_pusht_ablation_longer_arms_are_the_budget_curves_runs_at_their_budget():
     from benchmarks import pusht_ablation
 
     args = pusht_ablation.Args(epochs=4, data="d.zarr")
     folder, train, evaluate, epochs = pusht_ablation.run_options(args, "v-longer", 1, ["--max-steps", "2"])
-    assert (folder.name, epochs, folder.parent.name) == ("v-longer-seed1", 6, "pusht_ablation")
+    # pusht_budget.py's folder of RMF-v at 6 epochs, seed 1, trained with the same options
+    assert (folder.name, epochs, folder.parent.name) == ("rmfp-v-e6-seed1", 6, "pusht_budget")
     assert train == ["--task", "pusht", "--method", "rmfp-v", "--data", "d.zarr", "--seed", 1, "--max-steps", "2"]
     folder, train, _, epochs = pusht_ablation.run_options(args, "x1", 1)
     assert (folder.parent.name, folder.name, epochs) == ("pusht_table", "rmfp-x1-seed1", 4)
