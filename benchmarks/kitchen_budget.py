@@ -120,8 +120,8 @@ def record(args, argv, results, done, example, load, figure):
                  *(result_files.Metric(f"p{k}", f"p{k} %", ".0f") for k in (1, 2, 3)),
                  result_files.Metric("subtasks", "subtasks", ".2f")],
         commands=[run_files.command_line("kitchen_budget", argv), *example], seeds=args.seeds, budget=budget,
-        code=["envs/kitchen.py", "envs/kitchen_control.py", "envs/experts/kitchen.py", "benchmarks/runs.py",
-              "benchmarks/kitchen_table.py", "benchmarks/kitchen_budget.py"],
+        code=["envs/kitchen.py", "envs/kitchen_data.py", "envs/kitchen_control.py", "envs/experts/kitchen.py",
+              "benchmarks/runs.py", "benchmarks/kitchen_table.py", "benchmarks/kitchen_budget.py"],
         timing=load.summary(), figure=figure, notes=notes, extra={"paper_full_budget": full},
         results=run_files.results_folder(args.results))
 

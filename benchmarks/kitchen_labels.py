@@ -4,8 +4,9 @@
     python -m benchmarks.kitchen_labels --expert N [--labels ...] [--results results]
 
 Joint-space demonstrations (minari's, D4RL's, Diffusion Policy's arrays) are trained on as end-effector poses
-(envs/kitchen.py, pose_labels): each step's label is the pose that forward kinematics gives for the step's measured
-joints moved by the change of the native set point since the step before. For each episode this replays, in FrankaKitchen-v1 from the episode's first observation,
+(envs/kitchen_data.py, pose_labels): each step's label is the pose that forward kinematics gives for the step's
+measured joints moved by the change of the native set point since the step before. For each episode this replays,
+in FrankaKitchen-v1 from the episode's first observation,
 - the native joint actions (native replay): each step's set point is the recorded measurement plus the recorded
   velocity times dt, as when the file was recorded (the environment adds its actions to its own noisy joint
   measurement; the recorded one is put in its place), and
@@ -38,7 +39,7 @@ import time
 
 import numpy as np
 
-from envs import kitchen
+from envs import kitchen, kitchen_data
 from envs.kitchen_control import FINGER_MAX
 
 
@@ -54,7 +55,7 @@ def _next(env, episode):
     joints = episode.state[:, :9]
     following = joints[1:len(episode.actions) + 1]
     following = np.concatenate([following, joints[len(following):len(episode.actions)]])
-    labels = kitchen.pose_labels(env.controller, episode)
+    labels = kitchen_data.pose_labels(env.controller, episode)
     labels[:, :7] = _poses(env, following)[:, :7]
     return labels
 
@@ -67,18 +68,18 @@ def _next_fingers(env, episode):
 
 
 def _after_next(env, episode):
-    labels = kitchen.pose_labels(env.controller, episode)
+    labels = kitchen_data.pose_labels(env.controller, episode)
     ahead = np.minimum(np.arange(len(episode.actions)) + 2, len(episode.state) - 1)
     labels[:, :7] = _poses(env, episode.state[ahead, :9])[:, :7]
     return labels
 
 
 LABELS = {  # name -> (KitchenPoseEnv, JointEpisode) -> labels (T, 9) on A
-    "setpoint-step": lambda env, episode: kitchen.pose_labels(env.controller, episode),
+    "setpoint-step": lambda env, episode: kitchen_data.pose_labels(env.controller, episode),
     "next": _next,
     "next-fingers": _next_fingers,
     "after-next": _after_next,
-    "target": lambda env, episode: _poses(env, kitchen.native_setpoints(episode)),
+    "target": lambda env, episode: _poses(env, kitchen_data.native_setpoints(episode)),
 }
 
 
@@ -133,7 +134,7 @@ def check(path, episodes=0, labels=("setpoint-step",), noise=kitchen.NOISE_RATIO
     {label: [{"native", "pose": subtasks, "agree": bool, "hand_mean_mm", "hand_max_mm"} per episode]}."""
     from tqdm import tqdm
 
-    data = kitchen.joint_episodes(path)
+    data = kitchen_data.joint_episodes(path)
     data = data[:episodes] if episodes else data
     env = kitchen.KitchenPoseEnv(max(len(e.actions) for e in data) + 1, robot_noise_ratio=noise,
                                  object_noise_ratio=noise)
@@ -217,8 +218,9 @@ def main(argv=None):
                                                   results.Metric("hand_mean_mm", "hand mean mm", ".1f"),
                                                   results.Metric("hand_max_mm", "hand max mm", ".0f")],
             commands=[run_files.command_line("kitchen_labels", argv)], seeds=list(range(args.expert)),
-            budget=budget, code=["envs/kitchen.py", "envs/kitchen_control.py", "envs/experts/kitchen.py",
-                                 "benchmarks/kitchen_labels.py"], episodes=episodes, timing=load.summary(),
+            budget=budget, code=["envs/kitchen.py", "envs/kitchen_data.py", "envs/kitchen_control.py",
+                                 "envs/experts/kitchen.py", "benchmarks/kitchen_labels.py"], episodes=episodes,
+            timing=load.summary(),
             notes=notes, results=run_files.results_folder(args.results))
         print(f"written: {path}")
 

@@ -168,8 +168,8 @@ def record(args, argv, order, results, ceiling, example, load, figure):
     return result_files.record(
         "table3_kitchen", rows=rows, paper=paper, metrics=metrics, episodes=args.episodes,
         commands=[run_files.command_line("kitchen_table", argv), *example], seeds=args.seeds, budget=budget,
-        code=["envs/kitchen.py", "envs/kitchen_control.py", "envs/experts/kitchen.py", "benchmarks/runs.py",
-              "benchmarks/kitchen_table.py"],
+        code=["envs/kitchen.py", "envs/kitchen_data.py", "envs/kitchen_control.py", "envs/experts/kitchen.py",
+              "benchmarks/runs.py", "benchmarks/kitchen_table.py"],
         timing=load.summary(), figure=figure, notes=notes,
         extra={"expert": expert, "success_subtasks": kitchen.SUCCESS_SUBTASKS},
         results=run_files.results_folder(args.results))

@@ -12,7 +12,7 @@ import pytest
 
 import envs
 import policy
-from envs import kitchen
+from envs import kitchen, kitchen_data
 from envs.kitchen_control import REST, quat_conjugate, quat_multiply, rotvec
 from envs.experts.kitchen import about_axis, expert_episode, generate
 from conftest import TINY, run
@@ -143,14 +143,14 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
             for key, value in (("actions", actions), ("rewards", np.zeros(5)), ("terminations", np.zeros(5, bool)),
                                ("truncations", np.arange(5) == 4)):
                 h5.create_dataset(f"episode_{e}/{key}", data=value)
-    episodes = kitchen.load_demonstrations(tmp_path / "main_data.hdf5")
+    episodes = kitchen_data.load_demonstrations(tmp_path / "main_data.hdf5")
     assert len(episodes) == 2 and episodes[0][0].shape == (5, 30) and episodes[0][1].shape == (5, 9)
     obs0 = rollouts[0][0]
     np.testing.assert_allclose(episodes[0][0][3], np.concatenate([obs0[3, :9], obs0[3, 18:39]]))
-    assert env.dt == kitchen.CONTROL_DT == 0.08
+    assert env.dt == kitchen_data.CONTROL_DT == 0.08
 
     def setpoint(k):  # where FrankaKitchen-v1 sent the actuators at step k: measured + 2 a dt, within its bounds
-        return np.clip(obs0[k, :9] + 2 * rollouts[0][1][k] * 0.08, *kitchen.ROBOT_POS_BOUND.T)
+        return np.clip(obs0[k, :9] + 2 * rollouts[0][1][k] * 0.08, *kitchen_data.ROBOT_POS_BOUND.T)
     for k, joints in ((0, setpoint(0)), (2, obs0[2, :9] + setpoint(2) - setpoint(1))):  # step 0: its set point
         position, quat, fingers = kitchen.from_action(episodes[0][1][k])  # the measured joints + the set point's step
         p, q = pose_of(c, joints)
@@ -163,11 +163,11 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
     with h5py.File(tmp_path / "kitchen_d4rl.hdf5", "w") as h5:
         h5["observations"], h5["actions"] = flat, np.concatenate([a for _, a in rollouts])
         h5["terminals"], h5["timeouts"] = np.zeros(10, bool), np.arange(10) == 4
-    d4rl = kitchen.load_demonstrations(tmp_path / "kitchen_d4rl.hdf5")
+    d4rl = kitchen_data.load_demonstrations(tmp_path / "kitchen_d4rl.hdf5")
     assert [len(o) for o, _ in d4rl] == [5, 5]
     np.testing.assert_allclose(d4rl[1][0], episodes[1][0])
     np.testing.assert_allclose(d4rl[1][1], episodes[1][1], atol=1e-12)  # no label needs the final observation
-    obs, actions, ends = kitchen.episodes_to_arrays(d4rl)
+    obs, actions, ends = kitchen_data.episodes_to_arrays(d4rl)
     assert obs.shape == (10, 30) and list(ends) == [5, 10]
     _, mean = kitchen.pin_quaternions(actions[:, 3:7])
     assert np.all(actions[:, 3:7] @ mean > 0)
@@ -176,21 +176,21 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
     with h5py.File(tmp_path / "no_timeouts.hdf5", "w") as h5:
         h5["observations"], h5["actions"] = flat, np.concatenate([a for _, a in rollouts])
         h5["terminals"] = (np.arange(10) % 5 == 4).astype(np.float32)
-    no_timeouts = kitchen.load_d4rl(tmp_path / "no_timeouts.hdf5")
+    no_timeouts = kitchen_data.load_d4rl(tmp_path / "no_timeouts.hdf5")
     assert [len(o) for o, _ in no_timeouts] == [5, 5]
     for (o, a), (o_ref, a_ref) in zip(no_timeouts, d4rl):
         np.testing.assert_array_equal(o, o_ref), np.testing.assert_array_equal(a, a_ref)
     with h5py.File(tmp_path / "short_terminals.hdf5", "w") as h5:
         h5["observations"], h5["actions"], h5["terminals"] = flat, np.zeros((10, 9)), np.zeros(9)
     with pytest.raises(ValueError, match=r"short_terminals.hdf5: .*terminals and timeouts \(N,\), got .*\(9,\)"):
-        kitchen.load_d4rl(tmp_path / "short_terminals.hdf5")
+        kitchen_data.load_d4rl(tmp_path / "short_terminals.hdf5")
 
     with h5py.File(tmp_path / "broken.hdf5", "w") as h5:
         h5["observations"] = flat
     with pytest.raises(ValueError, match="broken.hdf5 has no 'actions'"):
-        kitchen.load_demonstrations(tmp_path / "broken.hdf5")
+        kitchen_data.load_demonstrations(tmp_path / "broken.hdf5")
     with pytest.raises(FileNotFoundError, match="python -m envs.experts.kitchen --out"):
-        kitchen.load_demonstrations(tmp_path / "missing.hdf5")
+        kitchen_data.load_demonstrations(tmp_path / "missing.hdf5")
 
 
 def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_set_points_step(tmp_path, env):
@@ -205,15 +205,15 @@ def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_set_po
         actions[i, :n], mask[i, :n] = a, 1
     folder = tmp_path / "kitchen"
     folder.mkdir()
-    for name, value in zip(kitchen.DP_FILES, (obs, actions, mask)):
+    for name, value in zip(kitchen_data.DP_FILES, (obs, actions, mask)):
         np.save(folder / name, value)
-    episodes = kitchen.load_demonstrations(folder)
+    episodes = kitchen_data.load_demonstrations(folder)
     assert [(o.shape, a.shape) for o, a in episodes] == [((5, 30), (5, 9)), ((3, 30), (3, 9))]
     for (o, a), rows, native in zip(episodes, obs, actions):
         n = len(o)
         np.testing.assert_array_equal(o, rows[:n, :30].astype(np.float64))
         sent = np.clip(rows[:n, :9].astype(np.float64) + 2 * native[:n].astype(np.float64) * 0.08,
-                       *kitchen.ROBOT_POS_BOUND.T)  # the real steps' set points
+                       *kitchen_data.ROBOT_POS_BOUND.T)  # the real steps' set points
         for k in range(n):
             joints = rows[k, :9].astype(np.float64) + sent[k] - (sent[k - 1] if k else rows[0, :9])
             position, quat, fingers = kitchen.from_action(a[k])
@@ -221,7 +221,7 @@ def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_set_po
             np.testing.assert_allclose(position, p, atol=1e-12)
             assert angle_between(quat, q) < 1e-9
             np.testing.assert_allclose(fingers, np.clip(sent[k, 7:9], 0, 0.04), atol=1e-12)
-    episode = kitchen.joint_episodes(folder)[1]
+    episode = kitchen_data.joint_episodes(folder)[1]
     np.testing.assert_array_equal(episode.actions, actions[1, :3])
     np.testing.assert_array_equal(episode.state, episodes[1][0])
     assert episode.qvel is None
@@ -229,8 +229,8 @@ def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_set_po
     def broken(name, value, match):
         np.save(folder / name, value)
         with pytest.raises(ValueError, match=match):
-            kitchen.load_dp_arrays(folder)
-        np.save(folder / name, dict(zip(kitchen.DP_FILES, (obs, actions, mask)))[name])
+            kitchen_data.load_dp_arrays(folder)
+        np.save(folder / name, dict(zip(kitchen_data.DP_FILES, (obs, actions, mask)))[name])
     broken("observations_seq.npy", obs[..., :59], r"observations_seq.npy: observations must be \(N, T, 60\), got "
                                                    r"\(2, 7, 59\)")
     broken("actions_seq.npy", actions[:, :6], r"actions_seq.npy: actions must be \(N, T, 9\) .*got \(2, 6, 9\)")
@@ -240,7 +240,7 @@ def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_set_po
     broken("existence_mask.npy", mask[:, :6], r"existence_mask.npy: existence_mask must be \(N, T\)")
     (folder / "actions_seq.npy").unlink()
     with pytest.raises(ValueError, match=r"kitchen has no actions_seq.npy"):
-        kitchen.load_demonstrations(folder)
+        kitchen_data.load_demonstrations(folder)
 
 
 @pytest.fixture(scope="module")
@@ -256,7 +256,7 @@ def test_expert_completes_four_subtasks_and_its_file_round_trips_and_replays(dem
     with h5py.File(path, "r") as h5:
         obs, actions = h5["episode_0/observations/observation"][()], h5["episode_0/actions"][()]
         assert len(h5["episode_0"].attrs["completed"]) == 4
-    (loaded_obs, loaded_actions), = kitchen.load_demonstrations(path)
+    (loaded_obs, loaded_actions), = kitchen_data.load_demonstrations(path)
     np.testing.assert_allclose(loaded_obs, kitchen.state_observation(obs[:-1]))
     np.testing.assert_array_equal(loaded_actions, actions)
     # the recorded poses, replayed from the same seed, reproduce every recorded observation
@@ -269,7 +269,7 @@ def test_expert_completes_four_subtasks_and_its_file_round_trips_and_replays(dem
     monkeypatch.setattr(h5py.File, "create_group", lambda *a, **k: 1 / 0)
     with pytest.raises(ZeroDivisionError):
         generate(path, episodes=1, seed=3, progress=False)
-    assert [p.name for p in path.parent.iterdir()] == ["demos.hdf5"] and len(kitchen.load_demonstrations(path)) == 1
+    assert [p.name for p in path.parent.iterdir()] == ["demos.hdf5"] and len(kitchen_data.load_demonstrations(path)) == 1
 
 
 def test_expert_styles_change_the_subtask_order():

@@ -23,7 +23,7 @@ import numpy as np
 
 from benchmarks import kitchen_labels
 from conftest import run
-from envs import kitchen
+from envs import kitchen, kitchen_data
 
 SEEDS = (0, 1)
 
@@ -32,7 +32,7 @@ def test_pose_labels_of_the_experts_joint_recording_complete_what_its_joint_acti
     path = tmp_path / "main_data.hdf5"
     completed = kitchen_labels.record_expert(path, SEEDS)  # the native actions the expert's poses became
     assert all(len(c) >= kitchen.SUCCESS_SUBTASKS for c in completed)
-    episodes = kitchen.joint_episodes(path)
+    episodes = kitchen_data.joint_episodes(path)
     assert [len(e.state) for e in episodes] == [len(e.actions) + 1 for e in episodes]
     assert all(np.abs(e.actions).max() <= 1 for e in episodes)  # FrankaKitchen-v1's action space
     rows = kitchen_labels.check(path)["setpoint-step"]
@@ -62,5 +62,5 @@ def test_the_expert_check_writes_its_result_file(tmp_path):
 def test_the_set_points_bounds_are_the_environments():
     """native_setpoints clips where FrankaKitchen-v1 clips its actuators' set points."""
     env = kitchen.KitchenPoseEnv()
-    np.testing.assert_array_equal(kitchen.ROBOT_POS_BOUND, env.kitchen.robot_env.robot_pos_bound[:9])
+    np.testing.assert_array_equal(kitchen_data.ROBOT_POS_BOUND, env.kitchen.robot_env.robot_pos_bound[:9])
     assert (env.kitchen.robot_env.robot_vel_bound[:9, 1] >= 2).all()  # 2 a never reaches the velocity bound
