@@ -45,7 +45,7 @@ from envs.kitchen_control import FINGER_MAX
 
 def _poses(env, joints):
     poses = [env.controller.forward(q) for q in joints]
-    return kitchen.to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]),
+    return kitchen_data.to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]),
                              np.clip(joints[:, 7:9], 0, FINGER_MAX))
 
 

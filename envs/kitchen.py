@@ -44,60 +44,32 @@ their actions with end-effector poses; `training_data` makes its windows.
 actions; the default --data, data/kitchen_expert.hdf5, is recorded on first use.
 KitchenPoseEnv.step's info["native"] is the joint action it sent; reset_to starts an episode from a recorded state.
 
-Exports: TASKS (the "kitchen" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, SUBTASKS, NOISE_RATIO, STATE, VELOCITY,
-to_action, from_action, pin_quaternions, KitchenPoseEnv, state_observation, training_data, subtask_shares, Episode,
-evaluate, table.
+The coordinates (to_action, from_action, pin_quaternions) and the observation's layout (STATE, VELOCITY,
+state_observation) are envs/kitchen_data.py's, beside the demonstration files that use them.
+
+Exports: TASKS (the "kitchen" Task), To, Tp, Ta, ACTION_MANIFOLD, EPOCHS, SUBTASKS, NOISE_RATIO, KitchenPoseEnv,
+training_data, subtask_shares, Episode, evaluate, table.
 """
 import functools
 
 import gymnasium
 import numpy as np
-import torch
 
 import envs
-from envs.kitchen_control import FINGER_MAX, PoseController
+from envs.kitchen_control import PoseController
+from envs.kitchen_data import STATE, episodes_to_arrays, from_action, load_demonstrations, state_observation
 from envs.workers import rollouts
-from manifolds import Euclidean, Product, Sphere, pin_sign
+from manifolds import Euclidean, Product, Sphere
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Product(Euclidean(3), Sphere(3), Euclidean(2))
 EPOCHS = 20  # train.py's default budget here, set by the CPU: see "Default budgets" in `git show ae17340:RESULTS.md`
 SUBTASKS = ("microwave", "kettle", "bottom burner", "top burner", "light switch", "slide cabinet", "hinge cabinet")
 SUCCESS_SUBTASKS = 4
-WORKSPACE_CENTRE, WORKSPACE_SCALE = np.array([-0.35, 0.45, 2.2]), 0.25
 EVAL_EPISODES, EVAL_STEPS, EVAL_SEED = 50, 280, 100_000
 DEFAULT_DATA = "data/kitchen_expert.hdf5"
 NOISE_RATIO = 0.1  # D4RL's and Diffusion Policy's robot and object observation noise ratios (v1 registers 0.01, 0.0005)
-STATE = np.r_[0:9, 18:39]  # joint and object positions in FrankaKitchen-v1's 59-number observation
-VELOCITY = np.r_[9:18, 39:59]  # and their velocities
 KETTLE_QUAT = np.s_[26:30]  # the kettle's free-joint quaternion in qpos
-
-
-def to_action(position, quaternion, fingers):
-    """(..., 3) site positions (m), (..., 4) quaternions, (..., 2) finger joints (m) -> (..., 9) points of A."""
-    u = (np.asarray(position, float) - WORKSPACE_CENTRE) / WORKSPACE_SCALE
-    q = np.asarray(quaternion, float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.concatenate([u, q, 2 * np.asarray(fingers, float) / FINGER_MAX - 1], -1)
-
-
-def from_action(action):
-    """(..., 9) points of A -> position (m), unit quaternion, finger joints (m); the inverse of to_action."""
-    a = np.asarray(action, float)
-    q = a[..., 3:7] / np.maximum(np.linalg.norm(a[..., 3:7], axis=-1, keepdims=True), 1e-12)
-    return WORKSPACE_CENTRE + WORKSPACE_SCALE * a[..., :3], q, (a[..., 7:9] + 1) * FINGER_MAX / 2
-
-
-def pin_quaternions(quaternions):
-    """Quaternions (N, 4) of either sign -> the same rotations on the hemisphere of their Frechet mean, and
-    that mean (manifolds.pin_sign: neither depends on the order or the signs that forward kinematics returned)."""
-    q, mean = pin_sign(torch.as_tensor(np.asarray(quaternions, float)))
-    return q.numpy(), mean.numpy()
-
-
-def state_observation(observation):
-    """FrankaKitchen-v1's observation (..., 59) -> the 30 joint and object positions."""
-    return np.asarray(observation, float)[..., STATE]
 
 
 class KitchenPoseEnv(gymnasium.Env):
@@ -160,9 +132,7 @@ class KitchenPoseEnv(gymnasium.Env):
 
 def training_data(options):
     """The windows of the demonstrations at options.data (envs/kitchen_data.py reads them)."""
-    from envs import kitchen_data  # which builds on this module's coordinates
-
-    obs, actions, ends = kitchen_data.episodes_to_arrays(kitchen_data.load_demonstrations(options.data))
+    obs, actions, ends = episodes_to_arrays(load_demonstrations(options.data))
     return envs.windows(obs, actions, ends, To, Tp)
 
 

@@ -1,5 +1,6 @@
-"""Franka Kitchen's demonstration files, read into joint space, and the end-effector pose labels of their actions
-(the action manifold of envs/kitchen.py).
+"""Franka Kitchen's data: the observation's layout, the coordinates of the action manifold A = R^3 x S^3 x R^2
+(envs/kitchen.py describes both), the demonstration files read into joint space, and the end-effector pose labels of
+their actions. envs/kitchen.py builds its environment on this module.
 
 Demonstrations: `load_minari` reads minari's `main_data.hdf5` (episode_N/{observations/observation,
 actions, rewards, terminations, truncations}); `load_d4rl` reads D4RL's flat kitchen hdf5 (observations
@@ -17,7 +18,8 @@ pose (its misses microwaves, hinge doors, kettles, a light switch).
 Our expert's own file (python -m envs.experts.kitchen) is in minari's layout with the commanded poses as actions
 already, which `load_minari` takes as they are.
 
-Exports: DP_FILES, CONTROL_DT, ROBOT_POS_BOUND, JointEpisode, native_setpoints, finger_targets, pose_labels,
+Exports: STATE, VELOCITY, WORKSPACE_CENTRE, WORKSPACE_SCALE, to_action, from_action, pin_quaternions,
+state_observation, DP_FILES, CONTROL_DT, ROBOT_POS_BOUND, JointEpisode, native_setpoints, finger_targets, pose_labels,
 joint_episodes, load_minari, load_d4rl, load_dp_arrays, load_demonstrations, episodes_to_arrays.
 """
 import collections
@@ -25,14 +27,46 @@ import pathlib
 
 import gymnasium
 import numpy as np
+import torch
 
-from envs.kitchen import VELOCITY, pin_quaternions, state_observation, to_action
-from envs.kitchen_control import PoseController
+from envs.kitchen_control import FINGER_MAX, PoseController
+from manifolds import pin_sign
+
+WORKSPACE_CENTRE, WORKSPACE_SCALE = np.array([-0.35, 0.45, 2.2]), 0.25
+STATE = np.r_[0:9, 18:39]  # joint and object positions in FrankaKitchen-v1's 59-number observation
+VELOCITY = np.r_[9:18, 39:59]  # and their velocities
 
 DP_FILES = ("observations_seq.npy", "actions_seq.npy", "existence_mask.npy")
 CONTROL_DT = 0.08  # s: FrankaKitchen-v1's control step (40 x 2 ms), over which a native action's velocity acts
 ROBOT_POS_BOUND = np.array([[-2.9, 2.9], [-1.8, 1.8], [-2.9, 2.9], [-3.1, 0.0], [-2.9, 2.9], [0.0, 3.8], [-2.9, 2.9],
                             [0.0, 0.04], [0.0, 0.04]])  # FrankaKitchen-v1's robot_pos_bound: it clips set points there
+
+def to_action(position, quaternion, fingers):
+    """(..., 3) site positions (m), (..., 4) quaternions, (..., 2) finger joints (m) -> (..., 9) points of A."""
+    u = (np.asarray(position, float) - WORKSPACE_CENTRE) / WORKSPACE_SCALE
+    q = np.asarray(quaternion, float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.concatenate([u, q, 2 * np.asarray(fingers, float) / FINGER_MAX - 1], -1)
+
+
+def from_action(action):
+    """(..., 9) points of A -> position (m), unit quaternion, finger joints (m); the inverse of to_action."""
+    a = np.asarray(action, float)
+    q = a[..., 3:7] / np.maximum(np.linalg.norm(a[..., 3:7], axis=-1, keepdims=True), 1e-12)
+    return WORKSPACE_CENTRE + WORKSPACE_SCALE * a[..., :3], q, (a[..., 7:9] + 1) * FINGER_MAX / 2
+
+
+def pin_quaternions(quaternions):
+    """Quaternions (N, 4) of either sign -> the same rotations on the hemisphere of their Frechet mean, and
+    that mean (manifolds.pin_sign: neither depends on the order or the signs that forward kinematics returned)."""
+    q, mean = pin_sign(torch.as_tensor(np.asarray(quaternions, float)))
+    return q.numpy(), mean.numpy()
+
+
+def state_observation(observation):
+    """FrankaKitchen-v1's observation (..., 59) -> the 30 joint and object positions."""
+    return np.asarray(observation, float)[..., STATE]
+
 
 JointEpisode = collections.namedtuple("JointEpisode", "state actions qvel")
 JointEpisode.__doc__ = """A joint-space demonstration: state (L, 30) the observed joint and object positions, actions

@@ -61,7 +61,7 @@ def test_ik_tracks_a_reachable_pose_to_millimetres_and_degrees(env):
     +-0.01 rad) it jitters about it: within 15 mm and 3 degrees at every step, its mean within 3 mm."""
     quiet = kitchen.KitchenPoseEnv(robot_noise_ratio=0.0, object_noise_ratio=0.0)
     target_position, target_quat = env.controller.forward(REST + np.array([0.2, 0.3, -0.2, 0.3, 0.2, -0.2, 0.3]))
-    action = kitchen.to_action(target_position, target_quat, [0.02, 0.01])
+    action = kitchen_data.to_action(target_position, target_quat, [0.02, 0.01])
     for sim in (quiet, env):
         sim.reset(seed=1)
         assert np.linalg.norm(target_position - sim.ee_pose()[0]) > 0.2  # a real move, 27 cm
@@ -100,22 +100,22 @@ def test_quaternions_of_either_sign_pin_to_the_same_points_on_the_hemisphere_of_
     axes = rng.normal(size=(50, 3))
     q = np.stack([quat_multiply(base, about_axis(a / np.linalg.norm(a), 0.3 * rng.uniform())) for a in axes])
     signs = rng.choice([-1.0, 1.0], (50, 1))
-    pinned, mean = kitchen.pin_quaternions(q)
-    pinned_flipped, mean_flipped = kitchen.pin_quaternions(signs * q)
+    pinned, mean = kitchen_data.pin_quaternions(q)
+    pinned_flipped, mean_flipped = kitchen_data.pin_quaternions(signs * q)
     np.testing.assert_allclose(pinned, pinned_flipped, atol=1e-12)
     np.testing.assert_allclose(mean, mean_flipped, atol=1e-12)
     assert np.all(pinned @ mean > 0) and angle_between(mean, base) < 0.1
     np.testing.assert_allclose(np.abs(np.sum(pinned * q, -1)), 1.0, atol=1e-12)  # the same rotations
-    np.testing.assert_allclose(kitchen.pin_quaternions(-q[:1])[0], kitchen.pin_quaternions(q[:1])[0])
+    np.testing.assert_allclose(kitchen_data.pin_quaternions(-q[:1])[0], kitchen_data.pin_quaternions(q[:1])[0])
 
 
 def test_action_coordinates_round_trip():
     rng = np.random.default_rng(0)
     p, q, f = rng.normal(size=(5, 3)), rng.normal(size=(5, 4)), rng.uniform(0, 0.04, (5, 2))
-    p2, q2, f2 = kitchen.from_action(kitchen.to_action(p, q, f))
+    p2, q2, f2 = kitchen_data.from_action(kitchen_data.to_action(p, q, f))
     np.testing.assert_allclose(p2, p), np.testing.assert_allclose(f2, f)
     np.testing.assert_allclose(q2, q / np.linalg.norm(q, axis=1, keepdims=True))
-    np.testing.assert_allclose(kitchen.to_action(kitchen.WORKSPACE_CENTRE, [1, 0, 0, 0], [0.0, 0.04]),
+    np.testing.assert_allclose(kitchen_data.to_action(kitchen_data.WORKSPACE_CENTRE, [1, 0, 0, 0], [0.0, 0.04]),
                                [0, 0, 0, 1, 0, 0, 0, -1, 1])
 
 
@@ -152,7 +152,7 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
     def setpoint(k):  # where FrankaKitchen-v1 sent the actuators at step k: measured + 2 a dt, within its bounds
         return np.clip(obs0[k, :9] + 2 * rollouts[0][1][k] * 0.08, *kitchen_data.ROBOT_POS_BOUND.T)
     for k, joints in ((0, setpoint(0)), (2, obs0[2, :9] + setpoint(2) - setpoint(1))):  # step 0: its set point
-        position, quat, fingers = kitchen.from_action(episodes[0][1][k])  # the measured joints + the set point's step
+        position, quat, fingers = kitchen_data.from_action(episodes[0][1][k])  # the measured joints + the set point's step
         p, q = pose_of(c, joints)
         np.testing.assert_allclose(position, p, atol=1e-12)
         assert angle_between(quat, q) < 1e-9
@@ -169,7 +169,7 @@ def test_minari_and_d4rl_loaders_turn_joint_trajectories_into_poses(tmp_path, en
     np.testing.assert_allclose(d4rl[1][1], episodes[1][1], atol=1e-12)  # no label needs the final observation
     obs, actions, ends = kitchen_data.episodes_to_arrays(d4rl)
     assert obs.shape == (10, 30) and list(ends) == [5, 10]
-    _, mean = kitchen.pin_quaternions(actions[:, 3:7])
+    _, mean = kitchen_data.pin_quaternions(actions[:, 3:7])
     assert np.all(actions[:, 3:7] @ mean > 0)
 
     # D4RL's kitchen generator writes no timeouts: terminals (1 at each demo's last step) end the episodes
@@ -216,7 +216,7 @@ def test_diffusion_policys_arrays_load_their_real_steps_labelled_with_the_set_po
                        *kitchen_data.ROBOT_POS_BOUND.T)  # the real steps' set points
         for k in range(n):
             joints = rows[k, :9].astype(np.float64) + sent[k] - (sent[k - 1] if k else rows[0, :9])
-            position, quat, fingers = kitchen.from_action(a[k])
+            position, quat, fingers = kitchen_data.from_action(a[k])
             p, q = pose_of(env.controller, joints)
             np.testing.assert_allclose(position, p, atol=1e-12)
             assert angle_between(quat, q) < 1e-9
@@ -257,7 +257,7 @@ def test_expert_completes_four_subtasks_and_its_file_round_trips_and_replays(dem
         obs, actions = h5["episode_0/observations/observation"][()], h5["episode_0/actions"][()]
         assert len(h5["episode_0"].attrs["completed"]) == 4
     (loaded_obs, loaded_actions), = kitchen_data.load_demonstrations(path)
-    np.testing.assert_allclose(loaded_obs, kitchen.state_observation(obs[:-1]))
+    np.testing.assert_allclose(loaded_obs, kitchen_data.state_observation(obs[:-1]))
     np.testing.assert_array_equal(loaded_actions, actions)
     # the recorded poses, replayed from the same seed, reproduce every recorded observation
     env.reset(seed=0)

@@ -69,7 +69,7 @@ hand held still while the door turns under it, fingers under the kettle's handle
 and record commanded poses.
 
 Demonstrations are recorded as minari records Franka Kitchen, with our actions: at each step the 59-number
-observation before the step and the pose commanded (9 numbers on A = R^3 x S^3 x R^2, kitchen.to_action),
+observation before the step and the pose commanded (9 numbers on A = R^3 x S^3 x R^2, kitchen_data.to_action),
 written as episode_N/{observations/observation (T+1, 59), actions (T, 9), rewards, terminations,
 truncations} to an hdf5 file, atomically (a temporary file, then a rename); the file's attrs hold the
 TASK_SETS (task_sets, one "a, b, c, d" string each), each episode's its seed, task_set (an index into them),
@@ -88,8 +88,9 @@ import mujoco
 import numpy as np
 
 from atomic import write_atomically
-from envs.kitchen import EVAL_SEED, EVAL_STEPS, KitchenPoseEnv, to_action
+from envs.kitchen import EVAL_SEED, EVAL_STEPS, KitchenPoseEnv
 from envs.kitchen_control import FINGER_MAX, quat_multiply
+from envs.kitchen_data import to_action
 
 GRASP_DEPTH = 0.03  # grasp point ahead of the site along its approach axis
 FORWARD = np.array([0.5, -0.5, -0.5, -0.5])  # site axes: x = world z, y = world x, z (approach) = world y
@@ -325,7 +326,7 @@ def generate(path, episodes=40, seed=0, progress=True, records=None):
         buffer = io.BytesIO()
         with h5py.File(buffer, "w") as h5:
             h5.attrs["source"] = "envs/experts/kitchen.py"
-            h5.attrs["actions"] = "pose"  # kitchen.to_action of the commanded pose, not joint velocities
+            h5.attrs["actions"] = "pose"  # kitchen_data.to_action of the commanded pose, not joint velocities
             h5.attrs["task_sets"] = [", ".join(tasks) for tasks in TASK_SETS]
             for e, (obs, actions, rewards, completed, order) in enumerate(records):
                 group = h5.create_group(f"episode_{e}")
