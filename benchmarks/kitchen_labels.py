@@ -46,7 +46,7 @@ from envs.kitchen_control import FINGER_MAX
 def _poses(env, joints):
     poses = [env.controller.forward(q) for q in joints]
     return kitchen_data.to_action(np.array([p for p, _ in poses]), np.array([q for _, q in poses]),
-                             np.clip(joints[:, 7:9], 0, FINGER_MAX))
+                                  np.clip(joints[:, 7:9], 0, FINGER_MAX))
 
 
 def _next(env, episode):

@@ -41,6 +41,7 @@ CONTROL_DT = 0.08  # s: FrankaKitchen-v1's control step (40 x 2 ms), over which 
 ROBOT_POS_BOUND = np.array([[-2.9, 2.9], [-1.8, 1.8], [-2.9, 2.9], [-3.1, 0.0], [-2.9, 2.9], [0.0, 3.8], [-2.9, 2.9],
                             [0.0, 0.04], [0.0, 0.04]])  # FrankaKitchen-v1's robot_pos_bound: it clips set points there
 
+
 def to_action(position, quaternion, fingers):
     """(..., 3) site positions (m), (..., 4) quaternions, (..., 2) finger joints (m) -> (..., 9) points of A."""
     u = (np.asarray(position, float) - WORKSPACE_CENTRE) / WORKSPACE_SCALE
