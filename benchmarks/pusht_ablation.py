@@ -11,7 +11,8 @@ velocity head, lambda_semi, the budget), scored as `pusht_table --episodes-extra
 on the protocol's 50 episodes at NFE 1, 2, 5 and 10, then on 500 (the standard error across episodes a third of
 50's). The arms that change nothing ("x1", "v") are Table II's runs of that seed in --table's folder, and the
 -longer arms are the Push-T budget curve's runs at that budget in --budget's folder (the same train.py and eval.py
-commands): trained once, shared by the scripts.
+commands): trained once, shared by the scripts. A budget other than Table II's (--epochs 20, at which the committed
+ablation ran) takes the runs without an option from the budget curve's folder too.
 Runs are seeded and resumable (finished runs are kept), in parallel processes of one torch thread each. Prints
 coverage at each NFE on 500 episodes with its standard error, and writes ablation.json to --out and the result
 file pusht_ablation.json to --results (benchmarks/results.py). The pole weight's eps and the endpoint head's
@@ -42,8 +43,8 @@ ARMS = {
     "v-unweighted": ("rmfp-v", ["--no-weight-velocity"], "no pole weight on the velocity head (the paper's)"),
     "x1-semi5": ("rmfp-x1", ["--lambda-semi", "5"], "lambda_semi 5 (LASA's)"),
     "v-semi5": ("rmfp-v", ["--lambda-semi", "5"], "lambda_semi 5 (LASA's)"),
-    "x1-longer": ("rmfp-x1", [], "1.5 times the epochs (30 at the default 20)"),
-    "v-longer": ("rmfp-v", [], "1.5 times the epochs (30 at the default 20)"),
+    "x1-longer": ("rmfp-x1", [], "1.5 times the epochs (30 at 20, 45 at the default 30)"),
+    "v-longer": ("rmfp-v", [], "1.5 times the epochs (30 at 20, 45 at the default 30)"),
 }
 LONGER = 1.5  # the -longer arms' budget over the others'
 
@@ -81,10 +82,12 @@ def run_options(args, arm, seed, extra=()):
     epochs = args.epochs or pusht.EPOCHS
     longer = arm.endswith("-longer")
     epochs = round(LONGER * epochs) if longer else epochs
-    if longer:  # pusht_budget.py's folder for this method, budget and seed
-        folder = ROOT / args.budget / f"{method}-e{epochs}-seed{seed}"
-    elif not options:  # pusht_table.py's
-        folder = ROOT / args.table / f"{method}-seed{seed}"
+    if longer or not options:  # a run of Table II at its budget, else of the budget curve at its own
+        table = ROOT / args.table / "table.json"
+        table_epochs = json.loads(table.read_text())["epochs"] if table.exists() else None
+        at_table = not longer if table_epochs is None else epochs == table_epochs  # no table yet: at its budget
+        folder = (ROOT / args.table / f"{method}-seed{seed}" if at_table
+                  else ROOT / args.budget / f"{method}-e{epochs}-seed{seed}")
     else:
         folder = ROOT / args.out / f"{arm}-seed{seed}"
     train = ["--task", "pusht", "--method", method, "--data", args.data, "--seed", seed, *extra, *options]

@@ -63,7 +63,8 @@ from manifolds import Sphere
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Sphere(2)
-EPOCHS = 20  # train.py's default budget here, set by the CPU: see "Default budgets" in `git show ae17340:RESULTS.md`
+EPOCHS = 30  # train.py's default budget here, set by the CPU (the paper: 600); 30, not 20, from the Push-T budget curve
+# and ablation (results/pusht_budget.json, results/pusht_ablation.json): RMF-x1 at NFE 1 gains 11 points from 20 to 30
 WORKSPACE, CENTRE, SCALE = 512, 256.0, 512.0
 GOAL_POSE = np.array([256.0, 256.0, np.pi / 4])
 SUCCESS_COVERAGE = 0.95

@@ -327,18 +327,25 @@ def test_pusht_ablation_runs_its_arms_and_shares_table_runs(tmp_path, demos):
     assert "x1-hemi" in out and "(2 episodes in brackets)" in out
 
 
-def test_pusht_ablation_longer_arms_are_the_budget_curves_runs_at_their_budget():
+def test_pusht_ablation_longer_arms_are_the_budget_curves_runs_at_their_budget(tmp_path):
     from benchmarks import pusht_ablation
 
-    args = pusht_ablation.Args(epochs=4, data="d.zarr")
+    args = pusht_ablation.Args(epochs=4, data="d.zarr", table=str(tmp_path / "table"))  # no Table II yet
     folder, train, evaluate, epochs = pusht_ablation.run_options(args, "v-longer", 1, ["--max-steps", "2"])
     # pusht_budget.py's folder of RMF-v at 6 epochs, seed 1, trained with the same options
     assert (folder.name, epochs, folder.parent.name) == ("rmfp-v-e6-seed1", 6, "pusht_budget")
     assert train == ["--task", "pusht", "--method", "rmfp-v", "--data", "d.zarr", "--seed", 1, "--max-steps", "2"]
     folder, train, _, epochs = pusht_ablation.run_options(args, "x1", 1)
-    assert (folder.parent.name, folder.name, epochs) == ("pusht_table", "rmfp-x1-seed1", 4)
+    assert (folder.parent, folder.name, epochs) == (tmp_path / "table", "rmfp-x1-seed1", 4)
     assert pusht_ablation.run_options(args, "v-semi5", 0)[1][-2:] == ["--lambda-semi", "5"]
     assert evaluate == ["--nfe", 1, 2, 5, 10, "--episodes", 50]
+    # Table II trained at 6 epochs: its runs are the -longer arms', and the budget curve's 4-epoch runs the others'
+    (tmp_path / "table").mkdir()
+    (tmp_path / "table" / "table.json").write_text(json.dumps({"epochs": 6}))
+    folder, _, _, epochs = pusht_ablation.run_options(args, "v-longer", 1)
+    assert (folder.parent, folder.name, epochs) == (tmp_path / "table", "rmfp-v-seed1", 6)
+    folder, _, _, epochs = pusht_ablation.run_options(args, "x1", 1)
+    assert (folder.parent.name, folder.name, epochs) == ("pusht_budget", "rmfp-x1-e4-seed1", 4)
 
 
 def test_image_training_data_are_the_frames_of_the_recorded_states(demos):
