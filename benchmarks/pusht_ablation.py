@@ -27,6 +27,7 @@ import time
 
 import cli
 from benchmarks import results, runs as run_files
+from benchmarks.pusht_budget import run_folder
 from benchmarks.pusht_table import HUMAN_DATA, NFES, PAPER, ROOT, standard_error
 from benchmarks.runs import evaluate_again, train_and_eval
 from envs import pusht
@@ -83,11 +84,7 @@ def run_options(args, arm, seed, extra=()):
     longer = arm.endswith("-longer")
     epochs = round(LONGER * epochs) if longer else epochs
     if longer or not options:  # a run of Table II at its budget, else of the budget curve at its own
-        table = ROOT / args.table / "table.json"
-        table_epochs = json.loads(table.read_text())["epochs"] if table.exists() else None
-        at_table = not longer if table_epochs is None else epochs == table_epochs  # no table yet: at its budget
-        folder = (ROOT / args.table / f"{method}-seed{seed}" if at_table
-                  else ROOT / args.budget / f"{method}-e{epochs}-seed{seed}")
+        folder = run_folder(ROOT / args.table, ROOT / args.budget, method, epochs, seed, without_table=not longer)
     else:
         folder = ROOT / args.out / f"{arm}-seed{seed}"
     train = ["--task", "pusht", "--method", method, "--data", args.data, "--seed", seed, *extra, *options]
@@ -154,7 +151,8 @@ def main(argv=None):
                  results.Metric("coverage", f"coverage % ({args.episodes} ep.)", ".1f")],
         commands=[run_files.command_line("pusht_ablation", argv), *example], seeds=args.seeds,
         budget=run_files.budget_of(scored, data=args.data),
-        code=["envs/pusht.py", "benchmarks/runs.py", "benchmarks/pusht_table.py", "benchmarks/pusht_ablation.py"],
+        code=["envs/pusht.py", "benchmarks/runs.py", "benchmarks/pusht_table.py", "benchmarks/pusht_budget.py",
+              "benchmarks/pusht_ablation.py"],
         timing=load.summary(), results=run_files.results_folder(args.results),
         notes=[f"{arm}: {ARMS[arm][0]}, {ARMS[arm][2]}" for arm in args.arms]
               + ["The paper's values in brackets are its Table II entries of the arm's method (its runs use the "

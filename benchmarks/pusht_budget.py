@@ -52,6 +52,15 @@ class Args:
     """folder of the result file pusht_budget.json (benchmarks/results.py)"""
 
 
+def run_folder(table, budget, method, epochs, seed, without_table=False):
+    """The folder of a run of `method` at `epochs` and `seed`: Table II's (table/<method>-seed<seed>) when table's
+    table.json is at that budget, else the budget curve's (budget/<method>-e<epochs>-seed<seed>); without_table:
+    whether it is Table II's while table has no table.json yet."""
+    table_file = table / "table.json"
+    at_table = json.loads(table_file.read_text())["epochs"] == epochs if table_file.exists() else without_table
+    return table / f"{method}-seed{seed}" if at_table else budget / f"{method}-e{epochs}-seed{seed}"
+
+
 def draw(results, path, episodes=50):
     """Coverage at NFE 1 and at NFE 10 against training steps, one line per method, the paper's entry dashed."""
     import matplotlib
@@ -113,16 +122,12 @@ def main(argv=None):
     split = argv.index("--") if "--" in argv else len(argv)
     args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
     data = args.data or (HUMAN_DATA if (ROOT / HUMAN_DATA).exists() else pusht.DEFAULT_DATA)
-    table_file = ROOT / args.table / "table.json"
-    table_epochs = json.loads(table_file.read_text())["epochs"] if table_file.exists() else None
     out = ROOT / args.out
     jobs = {}
     for method in args.methods:
         for epochs in args.epochs:
             for seed in args.seeds:
-                reused = epochs == table_epochs
-                folder = (ROOT / args.table / f"{method}-seed{seed}" if reused
-                          else out / f"{method}-e{epochs}-seed{seed}")
+                folder = run_folder(ROOT / args.table, out, method, epochs, seed)
                 jobs[(method, epochs, seed)] = (folder, ["--task", "pusht", "--method", method, "--data", data,
                                                          "--seed", seed, *extra],
                                                 ["--nfe", *NFES, "--episodes", args.episodes], epochs)
