@@ -63,7 +63,8 @@ from manifolds import Euclidean, Product, Sphere
 
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Product(Euclidean(3), Sphere(3), Euclidean(2))
-EPOCHS = 20  # train.py's default budget here, set by the CPU: see "Default budgets" in `git show ae17340:RESULTS.md`
+EPOCHS = 60  # train.py's default budget here (9360 steps of batch 64), set by the CPU: at 20 the one-NFE entries
+# were still climbing (RMF-x1-hemi 2 -> 10 %, RFM-hemi at NFE 10 24 -> 36 %: results/kitchen_budget.json)
 SUBTASKS = ("microwave", "kettle", "bottom burner", "top burner", "light switch", "slide cabinet", "hinge cabinet")
 SUCCESS_SUBTASKS = 4
 EVAL_EPISODES, EVAL_STEPS, EVAL_SEED = 50, 280, 100_000
