@@ -37,6 +37,7 @@ from benchmarks import results as result_files, runs as run_files
 from benchmarks.runs import train_and_eval
 
 FLOWS = ("rfmp", "rmfp-v", "rmfp-x1")
+COST = {"rmfp-x1": 3, "rmfp-v": 2, "rfmp": 1}  # relative training time a step on this CPU (times.json of the runs)
 PAPER = {  # Table III of the paper: success rate (%) at NFE 1, 2, 5, 10
     "rdp-eps": [3.7, 19.7, 36.9, 47.1],
     "rdp-x": [23.7, 41.7, 43.1, 39.1],
@@ -199,7 +200,10 @@ def main(argv=None):
             generate(data)
         results, times = {}, {}
         with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-            futures = {pool.submit(train_and_eval, *options(*job)): job for job in jobs}
+            # the longest trainings first (RMF's two network passes a step, then RFM, then RDP), so that the
+            # last job to finish is a short one; the table keeps the paper's row order
+            longest_first = sorted(jobs, key=lambda job: -COST.get(job[0], 0))
+            futures = {pool.submit(train_and_eval, *options(*job)): job for job in longest_first}
             for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
                 m, p, seed = futures[future]
                 run = label(m, p)
