@@ -31,15 +31,19 @@ evaluation seeds 100000 to 100019 and 20 of 20 on 100020 to 100039 (`git show ae
 
 Tool Hang (one arm, 7-D): the arm grasps the frame's grip from above, lifts it, turns it flat about the vertical
 and tips it upright (the hand then points along -y, the hook towards +x), carries the frame's tip over the
-stand's mount hole, closing the loop on the tip's pose, lowers it 5 cm in and lets go, and the frame slides down
-to the stand's base. It crosses over the frame high, grasps the tool's grip from above, carries the ring flat over
+stand's mount hole, closing the loop on the tip's pose, lowers it 5 cm in and lets go; the frame slides a
+centimetre until its top bar rests on a finger, and the open hand lowers it on that finger to just over the
+stand's base before backing off (let fall the rest of the way, a frame can land spinning in the mount and be thrown
+out of it). It crosses over the frame high, grasps the tool's grip from above, carries the ring flat over
 the hook, waits there (up to 3 s) for a frame that jammed on its way down, and lowers the ring around the hook
 with its near edge B resting on the bar; then it carries the grip round B, from 90 to 155 degrees in 20 steps,
 turning the hand by half as much (the tool pivots in the fingers about this very axis, and B's contact with the
 bar turns the ring), so that the ring's far edge swings down past the end of the bar and under it, and lets go:
-the tool falls onto the bar and hangs. Measured (`--task toolhang --episodes 20 --seed S`): 17 of 20 on seeds 0
-to 19 since the pose is read without sim.forward; before, 20 of 20 there (tuned on), 18 of 20 on the unseen
-evaluation seeds 100000 to 100019 and 19 of 20 on 100020 to 100039 (`git show ae17340:RESULTS.md`).
+the tool falls onto the bar and hangs. Measured (`--task toolhang --episodes 20 --seed S`, the pose read without
+sim.forward): 20 of 20 on seeds 0 to 19 (tuned on: the frame's lowering on the finger was added for seed 8, the
+one failure there before it, 19 of 20) and 50 of 50 on the unseen evaluation seeds 100000 to 100049. Before the
+pose was read without sim.forward: 20 of 20 on 0 to 19, 18 of 20 on 100000 to 100019 and 19 of 20 on 100020 to
+100039 (`git show ae17340:RESULTS.md`).
 
 Exports: Arm, yaw_rotation, transport_script, toolhang_script, OPEN, CLOSED, POS_STEP, ROT_STEP.
 """
@@ -263,12 +267,14 @@ def transport_script(env, rng):
 def toolhang_script(env, rng):
     """The arm's generator for ToolHang (see the module docstring): the frame into the stand, then the tool onto
     the frame's hook. It draws nothing from rng: the scene's own randomness varies the demonstrations.
-    Measured before the pose was read without sim.forward: 20 of 20 on seeds 0 to 19 (tuned on), 18 of 20 on the
-    unseen 100000 to 100019, 19 of 20 on 100020 to 100039, 49 of 50 on 0 to 49; since, 17 of 20 on 0 to 19. The
-    failures then, traced afterwards and not fixed, are of two kinds: the frame
-    jammed high in the mount and did not free itself in the 3 s wait, so the ring went onto a hook that was not
-    where the frame ends up (100005, 100024); or the frame was in place but the ring's far edge caught at the end
-    of the bar instead of swinging under it (100004, 43)."""
+    Measured (the pose read without sim.forward): 20 of 20 on seeds 0 to 19 (tuned on) and 50 of 50 on the unseen
+    100000 to 100049; before the frame was lowered on the finger, 19 of 20 on 0 to 19 (seed 8: the frame, let fall
+    from 5 cm in, landed spinning in the mount and was thrown out of it). Before the pose was read without
+    sim.forward: 20 of 20 on 0 to 19, 18 of 20 on 100000 to 100019, 19 of 20 on 100020 to 100039, 49 of 50 on 0 to
+    49, the failures (traced then, not seen since) of two kinds: the frame jammed high in the mount and did not free
+    itself in the 3 s wait, so the ring went onto a hook that was not where the frame ends up (100005, 100024); or
+    the frame was in place but the ring's far edge caught at the end of the bar instead of swinging under it
+    (100004, 43)."""
     th, arm = env.env, Arm(env, 0)
     model, data = th.sim.model, th.sim.data
     names = ("frame_tip_site", "frame_hang_site", "frame_intersection_site", "tool_hole1_center")
@@ -314,7 +320,13 @@ def toolhang_script(env, rng):
                              max_steps=40)
         hand = arm.pose()
         yield from arm.hold(hand[0], hand[1], OPEN, 10)
-        yield from arm.move(hand[0] - 0.1 * hand[1][:, 2], hand[1], OPEN, tolerance=0.02)  # back off the rod
+        # the frame slides a centimetre and its top bar comes to rest on a finger: lower the open hand with it until
+        # the tip is just over the stand's base (when the hand backed off at once, the finger dragged the bar, and the
+        # frame fell the rest of the way, landed spinning in the mount and was thrown out of it: seed 8)
+        drop = max(0.0, data.site_xpos[site["frame_tip_site"]][2] - (hole[2] - 0.135))
+        low = hand[0] - [0, 0, drop]
+        yield from arm.move(low, hand[1], OPEN, tolerance=0.005, speed=0.15, max_steps=40)
+        yield from arm.move(low - 0.1 * hand[1][:, 2], hand[1], OPEN, tolerance=0.02)  # back off the rod
         yield from arm.move(arm.pose()[0] * [1, 1, 0] + [0, 0, transit], hand[1], OPEN, tolerance=0.03)
 
     ring = lambda: site_pose("tool_hole1_center")
