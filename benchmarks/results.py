@@ -52,6 +52,9 @@ SECTIONS = {
                        "python -m benchmarks.kitchen_labels --expert 40 --labels setpoint-step next"),
     "table4_toolhang": ("Table IV: Robomimic Tool Hang", "python -m benchmarks.robomimic_table --task toolhang"),
     "toolhang_budget": ("Tool Hang against the training budget", "python -m benchmarks.robomimic_budget --task toolhang"),
+    "toolhang_demos": ("Tool Hang: how many demonstrations",
+                       "python -m benchmarks.robomimic_demos --task toolhang --data data/toolhang_expert_50.hdf5 "
+                       "data/toolhang_expert.hdf5"),
     "table5_transport": ("Table V: Robomimic Transport", "python -m benchmarks.robomimic_table --task transport"),
     "transport_budget": ("Transport against the training budget",
                          "python -m benchmarks.robomimic_budget --task transport"),

@@ -2,13 +2,14 @@
 training steps, for RMF-v and RFM, beside the paper's values (its Tables IV and V, at its full budget).
 
     python -m benchmarks.robomimic_budget --task toolhang|transport [--epochs 3 9 27] [--episodes 10] [--jobs 2]
-        [--methods rmfp-v rfmp] [--nfe 1 10] [--seeds 0] [--out runs/<task>_budget] [--results results]
-        [-- extra train.py options]
+        [--methods rmfp-v rfmp] [--largest rmfp-x1] [--nfe 1 10] [--seeds 0] [--out runs/<task>_budget]
+        [--results results] [-- extra train.py options]
 
 Each (method, epochs, seed) is one run of train.py on the task's default demonstrations (recorded by the scripted
 expert on first use, envs/experts/robomimic.py), with its own warm-up and cosine schedule run to the end (a run
 shorter than four warm-ups, 2000 steps at train.py's 500, warms up over a quarter of its steps), then eval.py on the
-evaluation episodes (seeds 100000 + i, 700 steps); finished runs are kept and unfinished ones resume
+evaluation episodes (seeds 100000 + i, 700 steps); a --largest method is trained at the largest budget only, one
+point beside the curves; finished runs are kept and unfinished ones resume
 (benchmarks/runs.py). Each point is the mean over --seeds. Prints the table, writes budget.json and budget.png
 (success and stages against steps, the paper's values as dashed lines) to the output folder, and the result file
 <task>_budget.json to --results (benchmarks/results.py; the figure to docs/figures/<task>_budget.png, or beside the
@@ -40,6 +41,8 @@ class Args:
     """methods to train"""
     epochs: tuple[int, ...] = (3, 9, 27)
     """the budgets: epochs per run, each with its own schedule"""
+    largest: tuple[str, ...] = ()
+    """methods trained at the largest budget only, a point each beside the curves (e.g. rmfp-x1)"""
     nfe: tuple[int, ...] = (1, 10)
     """network evaluations per chunk at evaluation"""
     episodes: int = 10
@@ -90,14 +93,23 @@ def plot(path, task, points, paper, nfes):
     plt.close(fig)
 
 
+def budgets(args, method):
+    """The epochs `method` is trained at, smallest first: all of --epochs, or the largest for a --largest one."""
+    return [max(args.epochs)] if method in args.largest and method not in args.methods else sorted(args.epochs)
+
+
+def every_method(args):
+    return list(dict.fromkeys([*args.methods, *args.largest]))
+
+
 def record(args, argv, data, results, example, load, figure):
     """results/<task>_budget.json: a row per method, budget and NFE ("RMF-v 720 steps"), the success rate and the
     stages' shares (means over seeds); the paper's values (at its full budget) in paper_full_budget and a note."""
     rows, stage_names = [], {}
-    for m in args.methods:
+    for m in every_method(args):
         name = PAPER_NAMES.get(m, m)
-        steps = [results[m, e, args.seeds[0]][0]["step"] for e in sorted(args.epochs)]
-        for e, step in zip(sorted(args.epochs), steps):
+        steps = [results[m, e, args.seeds[0]][0]["step"] for e in budgets(args, m)]
+        for e, step in zip(budgets(args, m), steps):
             epochs = f"{e} epoch{'s' * (e != 1)}"
             label = f"{name} {step} steps" if len(set(steps)) == len(steps) else f"{name} {epochs}, {step} steps"
             for nfe in args.nfe:
@@ -109,7 +121,7 @@ def record(args, argv, data, results, example, load, figure):
                              "steps": step, "epochs": e})
     paper = PAPER.get(args.task, {})
     shown = [n for n in args.nfe if n in NFES]
-    full = {PAPER_NAMES.get(m, m): [paper[m][NFES.index(n)] for n in shown] for m in args.methods if m in paper}
+    full = {PAPER_NAMES.get(m, m): [paper[m][NFES.index(n)] for n in shown] for m in every_method(args) if m in paper}
     notes = [f"The paper's success at its full budget, NFE {', '.join(map(str, shown))}: "
              + "; ".join(f"{name} " + ", ".join(f"{{paper_full_budget[{name}][{i}]}}%" for i in range(len(shown)))
                          for name in full) + "."] if full and shown else []
@@ -137,7 +149,7 @@ def main(argv=None):
     data = ROOT / (args.data or robomimic.default_data(args.task))
     out = ROOT / (args.out or f"runs/{args.task}_budget")
     jobs = [(m, e, seed) for e in sorted(args.epochs, reverse=True) for seed in args.seeds
-            for m in args.methods]  # the longest first
+            for m in every_method(args) if e in budgets(args, m)]  # the longest first
     horizon = ["--horizon", args.horizon] if args.horizon else []
     several = len(args.seeds) > 1
 
@@ -159,9 +171,9 @@ def main(argv=None):
                 results[job] = future.result()
                 print(f"[{i}/{len(jobs)}] {job if several else job[:2]} done ({time.time() - start:.0f} s)",
                       flush=True)
-        points = {m: [] for m in args.methods}
-        for m in args.methods:
-            for e in sorted(args.epochs):
+        points = {m: [] for m in every_method(args)}
+        for m in every_method(args):
+            for e in budgets(args, m):
                 by_seed = [{str(r["nfe"]): r for r in results[m, e, s][0]["results"]} for s in args.seeds]
                 nfes = list(by_seed[0])
                 scores, times = results[m, e, args.seeds[0]]

@@ -558,3 +558,44 @@ def test_budget_script_trains_each_budget_and_draws_the_curves(tmp_path, capsys)
     assert "1 steps | NFE 1:  50.0 (60), frame in stand 100 |" in out
     assert "2 steps | NFE 1:   0.0 (60), frame in stand 50 |" in out
     assert result_rows() == [(1, 1, 50.0, 100.0), (2, 2, 0.0, 50.0)]
+
+
+def test_demos_script_trains_each_file_at_the_same_steps_and_shares_the_default_recordings_run(tmp_path):
+    """python -m benchmarks.robomimic_demos: each file gets the whole epochs nearest the step budget (40 and 80
+    windows at batch 8: 5 and 10 steps an epoch, so 10 steps are 2 and 1 epochs), one run each, its scores in the
+    result file's rows; the default recording's run is the budget curve's folder, the others under --out."""
+    from benchmarks import robomimic_demos
+
+    assert robomimic_demos.epochs_for(5000, 45_000) == 7 and robomimic_demos.epochs_for(10, 640) == 1
+    with pytest.raises(ValueError, match="no batch"):
+        robomimic_demos.epochs_for(10, 63)
+    small, large = tmp_path / "small.hdf5", tmp_path / "large.hdf5"
+    robomimic.write_hdf5(small, synthetic_demos("toolhang", [20, 20]), robomimic.env_args("toolhang"))
+    robomimic.write_hdf5(large, synthetic_demos("toolhang", [20, 20, 20, 20], seed=1), robomimic.env_args("toolhang"))
+    command = ["--task", "toolhang", "--data", str(small), str(large), "--steps", "10", "--method", "rfmp", "--nfe",
+               "1", "--episodes", "1", "--horizon", "8", "--out", str(tmp_path / "demos"), "--budget-out",
+               str(tmp_path / "budget"), "--results", str(tmp_path / "results"), "--", *TINY, "--batch-size", "8"]
+    out = run("-m", "benchmarks.robomimic_demos", *command).stdout
+    folders = [tmp_path / "demos" / "small" / "rfmp-e2-seed0", tmp_path / "demos" / "large" / "rfmp-e1-seed0"]
+    runs = [json.loads((folder / "eval.json").read_text()) for folder in folders]
+    assert [r["step"] for r in runs] == [10, 10] and [r["config"]["epochs"] for r in runs] == [2, 1]
+    rows = json.loads((tmp_path / "results" / "toolhang_demos.json").read_text())["rows"]
+    assert [(r["method"], r["demonstrations"], r["windows"], r["epochs"], r["steps"]) for r in rows] == [
+        ("RFM, 2 demonstrations", 2, 40, 2, 10), ("RFM, 4 demonstrations", 4, 80, 1, 10)]
+    assert [(r["success"], r["frame_in_stand"]) for r in rows] == [
+        (r["results"][0]["success"], r["results"][0]["stages"]["frame in stand"]) for r in runs]
+    assert "RFM, 4 demonstrations" in out and "80 windows   1 epochs     10 steps" in out
+
+    args = robomimic_demos.Args(task="toolhang", method="rmfp-v", budget_out=str(tmp_path / "budget"))
+    default = robomimic_demos.ROOT / robomimic.default_data("toolhang")
+    assert robomimic_demos.run_folder(args, default, 7) == tmp_path / "budget" / "rmfp-v-e7-seed0"
+    assert robomimic_demos.run_folder(args, small, 7) == (robomimic_demos.ROOT / "runs" / "toolhang_demos" / "small"
+                                                          / "rmfp-v-e7-seed0")
+
+
+def test_budget_script_trains_a_largest_only_method_at_the_largest_budget_alone():
+    from benchmarks import robomimic_budget
+
+    args = robomimic_budget.Args(methods=("rmfp-v", "rfmp"), largest=("rmfp-x1", "rfmp"), epochs=(26, 2, 7))
+    assert robomimic_budget.every_method(args) == ["rmfp-v", "rfmp", "rmfp-x1"]
+    assert [robomimic_budget.budgets(args, m) for m in robomimic_budget.every_method(args)] == [[2, 7, 26]] * 2 + [[26]]
