@@ -26,7 +26,9 @@ from envs.experts.robomimic_pick import can_script, lift_script
 from envs.experts.robomimic_scripts import toolhang_script, transport_script
 
 SCRIPTS = {"lift": lift_script, "can": can_script, "transport": transport_script, "toolhang": toolhang_script}
-EPISODES = {"lift": 100, "can": 100, "transport": 20, "toolhang": 20}  # the default recording's episodes
+# the default recording's episodes; Tool Hang's 100: on 20 (17 successes then) no policy succeeded up to 2,160 steps,
+# and 50 against 100 at one budget is results/toolhang_demos.json (the paper's policies learn from 200 human ones)
+EPISODES = {"lift": 100, "can": 100, "transport": 20, "toolhang": 100}
 
 
 def expert_episode(task, seed, cameras=False, max_steps=None, env=None):
@@ -95,7 +97,7 @@ class Args:
     task: str = "transport"
     """transport or toolhang"""
     episodes: int | None = None
-    """episodes to run (default: 100 on lift and can, 20 on transport and toolhang)"""
+    """episodes to run (default: 100 on lift, can and toolhang, 20 on transport)"""
     seed: int = 0
     """seed of the first episode (episode e starts from RobomimicEnv.reset(seed + e))"""
     out: str = ""
