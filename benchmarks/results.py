@@ -55,6 +55,8 @@ SECTIONS = {
     "toolhang_demos": ("Tool Hang: how many demonstrations",
                        "python -m benchmarks.robomimic_demos --task toolhang --data data/toolhang_expert_50.hdf5 "
                        "data/toolhang_expert.hdf5"),
+    "toolhang_failures": ("Tool Hang: where the policies fail",
+                          "python -m benchmarks.toolhang_failures --runs runs/toolhang_budget/rmfp-v-e24-seed0"),
     "table5_transport": ("Table V: Robomimic Transport", "python -m benchmarks.robomimic_table --task transport"),
     "transport_budget": ("Transport against the training budget",
                          "python -m benchmarks.robomimic_budget --task transport"),
