@@ -19,7 +19,7 @@ and _check_tool_on_frame, whose parts are read separately here):
 - the chunk timing: how far the commanded position (the first three action numbers, scaled by the controller's
   5 cm) jumps from one executed step to the next, between the last action of a chunk and the first of the next
   against the steps inside a chunk (the median of each, mm; a policy whose chunks do not join has a boundary jump
-  much larger than its inner ones).
+  much larger than its inner ones; the expert's actions, cut into chunks of Ta = 8, give the reference for both).
 An episode's failure stage is the first it never reached. Prints a line per run, NFE and episode and the table;
 writes results/toolhang_failures.json (benchmarks/results.py), the per-episode records in its "episodes".
 """
@@ -128,24 +128,28 @@ def jumps(chunks):
 
 
 def expert_episode(seed, horizon):
-    """The scripted expert on RobomimicEnv.reset(seed), probed as the policies are; it stops at success."""
+    """The scripted expert on RobomimicEnv.reset(seed), probed as the policies are; it stops at success. Its jumps
+    are read on its actions cut into chunks of Ta, as the policies execute theirs (it has no chunks: a reference for
+    both)."""
     from envs.experts.robomimic import SCRIPTS
 
     env = robomimic.RobomimicEnv("toolhang")
     try:
         env.reset(seed=seed)
-        probe = Probe(env.env)
+        probe, actions = Probe(env.env), []
         (arm,), (script,) = SCRIPTS["toolhang"](env, np.random.default_rng(seed))
         for _ in range(horizon):
             try:
                 action = next(script)
             except StopIteration:
                 action = arm.stay()
-            _, _, success, _ = env.step(np.clip(action, -1, 1))
+            actions.append(np.clip(action, -1, 1))
+            _, _, success, _ = env.step(actions[-1])
             probe(success)
             if success:
                 break
-        return {"success": bool(success), **probe.result(), "inner_jump_mm": None, "join_jump_mm": None}
+        chunks = [actions[k:k + robomimic.Ta] for k in range(0, len(actions), robomimic.Ta)]
+        return {"success": bool(success), **probe.result(), **jumps(chunks)}
     finally:
         env.env.close()
 

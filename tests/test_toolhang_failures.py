@@ -32,6 +32,7 @@ def test_the_expert_reaches_every_stage_in_the_tasks_order_and_robosuites_succes
     assert order == sorted(order) and first["frame grasped"] < first["frame lifted"] < first["tool grasped"]
     assert first["success"] == e["steps"]  # the episode stops at success
     assert e["closest_tip_mm"] < 1000 * failures.TIP_TOLERANCE
+    assert e["inner_jump_mm"] is not None and e["join_jump_mm"] is not None  # its actions cut into chunks of Ta
     th = robomimic.RobomimicEnv("toolhang").env
     ring_tolerance = th.tool_args["inner_radius_1"] - th.frame_args["frame_thickness"] / 2.0
     assert e["closest_ring_mm"] < 1000 * ring_tolerance  # the bar is nearer than the line robosuite tests
