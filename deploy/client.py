@@ -1,7 +1,9 @@
 """The policy server's client, asynchronous chunks for a control loop, and a loopback benchmark:
 python -m deploy.client --address tcp://127.0.0.1:5555 --clients 1 4 --requests 200.
 
-It speaks the server's wire format (deploy/wire.py: a JSON header frame, then the arrays' raw bytes).
+It speaks the server's wire format (deploy/wire.py: a JSON header frame, then the arrays' raw bytes), and sends
+no frame over the server's bound (wire.FRAME_BYTES, or the server's own once info() has told it), which the
+server would not read and so never answer: such a request raises ValueError naming the bound instead.
 
 AsyncChunks runs a control loop one action per step: it asks for the next chunk `lead` steps before the
 current one runs out, with the observation of that step, and while it waits the current chunk goes on, so
@@ -19,7 +21,7 @@ import time
 import numpy as np
 
 import cli
-from deploy.wire import pack, unpack
+from deploy.wire import FRAME_BYTES, pack, unpack
 
 
 class ServerError(RuntimeError):
@@ -48,12 +50,24 @@ class PolicyClient:
         self.socket.connect(address)
         self.ids = itertools.count()
         self.waiting = None  # the id of the request whose reply is awaited
+        self.limits = None  # the server's, once info() has asked
 
     def send(self, obs, seed=None, nfe=None):
         """Ask for the chunk of obs ((B, To, obs_dim) array, or {"state": ..., camera: ...}) at `nfe` (None: the
-        server's); returns the request id."""
+        server's); returns the request id. ValueError, before anything is sent, for an array over the server's
+        frame bound: a server whose largest allowed request needs more than FRAME_BYTES says so in info(), asked
+        then."""
         arrays = obs if isinstance(obs, dict) else {"state": obs}
         arrays = {k: np.asarray(v, np.uint8 if k != "state" else np.float32) for k, v in arrays.items()}
+        if self.limits is None and max(a.nbytes for a in arrays.values()) > FRAME_BYTES:
+            self.info()
+        bound = self.limits["max_frame_bytes"] if self.limits else FRAME_BYTES
+        for name, a in arrays.items():
+            if a.nbytes > bound:
+                rows = bound // (a.nbytes // len(a)) if a.ndim and len(a) else 0
+                raise ValueError(f"obs[{name!r}] is {a.nbytes} bytes, over the server's frame bound max_frame_bytes = "
+                                 f"{bound}, which it would not read nor answer: send at most {rows} observations "
+                                 f"per request")
         header = {"id": next(self.ids), "obs": {k: {"shape": list(v.shape), "dtype": str(v.dtype)}
                                                 for k, v in arrays.items()}}
         if seed is not None:
@@ -91,7 +105,9 @@ class PolicyClient:
         """The served policy's description: method, nfe, manifold, horizons, obs_dim, cameras, task."""
         self.waiting = next(self.ids)
         self.socket.send_multipart(pack({"id": self.waiting, "info": True}))
-        return self.receive()
+        info = self.receive()
+        self.limits = info.get("limits")
+        return info
 
     def __call__(self, obs, nfe=None, generator=None, seed=None):
         """As Policy(obs, nfe, generator): send and wait; a generator (numpy or torch) draws each request's seed."""

@@ -12,14 +12,18 @@ A malformed request (not our framing, arrays of the wrong shape or dtype, a miss
 that names what is wrong, and the server goes on; a reply to a client that is gone is dropped by ZeroMQ (a
 ROUTER does not queue for unknown peers), so it costs nothing. Ctrl-C or SIGTERM stops the server.
 
-Limits, so that no request holds the one serving loop for long and a client queued behind another is answered:
-  - a request holds at most --max-request-batch observations (256): one whose header declares more gets an
-    error reply naming the limit, from the header alone, before its arrays are read or the policy runs;
-  - each frame the socket accepts (ZeroMQ's MAXMSGSIZE, which bounds frames, not their count) is at most what
-    the largest allowed request needs: --max-request-batch x the largest observation's bytes (the state stack
-    To x obs_dim in float64, or one camera's To x H x W x 3 uint8), or HEADER_BYTES (64 KiB) for the header if
-    that is more. A larger frame is not read: ZeroMQ disconnects its sender, who gets no reply (a client reads
-    the bound in info()["limits"]["max_frame_bytes"]);
+Limits, so that no request holds the one serving loop for long and a client queued behind another is answered;
+each is refused by an error reply that names it, and the server goes on:
+  - a request is its header frame (HEADER_BYTES, 64 KiB, at most; a longer one is not parsed) and one frame per
+    array its header names (an info request is its header alone); a message of more frames is refused unread;
+  - a request holds at most --max-request-batch observations (256): one whose header declares more is refused
+    from the header alone, before its arrays are read or the policy runs;
+  - each frame the socket reads (ZeroMQ's MAXMSGSIZE, which bounds frames, not their count) is at most
+    wire.FRAME_BYTES (16 MiB), or what the largest allowed request needs if that is more: --max-request-batch x
+    the largest observation's bytes (the state stack To x obs_dim in float64, or one camera's To x H x W x 3
+    uint8). It sits far above what the batch limit refuses (200,000 LASA state stacks are 4.8 MB), so that an
+    oversized request is read and refused by name; a frame over it is not read: ZeroMQ disconnects its sender
+    unanswered, and deploy/client.py refuses to send one (the bound: info()["limits"]["max_frame_bytes"]);
   - one loop turn reads at most --max-batch messages and runs at most --max-batch observations (or one
     request's), then answers; ZeroMQ's ROUTER reads its peers in turn, so a client's request waits behind at
     most a bounded amount of others' work.
@@ -46,12 +50,12 @@ import torch
 
 import cli
 from checkpoint import find_checkpoint, load_checkpoint
-from deploy.wire import pack, read_arrays, read_header
+from deploy.wire import FRAME_BYTES, pack, read_arrays, read_header
 from policy import as_observation, policy_from_checkpoint
 
 HEADER_BYTES = 64 << 10
-"""the largest header frame the socket accepts where the arrays need less: a request's header names its arrays
-and a few numbers, well under 1 KiB; the rest is room for long camera names and a client's whitespace"""
+"""the largest header frame the server parses: a request's header names its arrays and a few numbers, well under
+1 KiB; the rest is room for long camera names and a client's whitespace"""
 
 
 @dataclasses.dataclass
@@ -71,7 +75,7 @@ class Args:
     more observations, up to --max-request-batch, is answered by a call of its own)"""
     max_request_batch: int = 256
     """most observations one request may hold: a header declaring more gets an error reply before its arrays are
-    read; it also bounds the frames the socket accepts (ZeroMQ's MAXMSGSIZE) to what such a request needs"""
+    read; where such a request needs frames over wire.FRAME_BYTES, the socket's frame bound (MAXMSGSIZE) is that"""
     max_abs_state: float = 0.0
     """refuse a state with |x| above this, in the observation's own units, as a sensor fault (0: refuse only what
     is not finite in float32; the server knows no sensor's range, see the module's docstring)"""
@@ -133,10 +137,11 @@ class Server:
         self.expected = {"state": ((info["horizons"]["observation"], info["obs_dim"]), ("float32", "float64")),
                          **{k: ((info["horizons"]["observation"], *size, 3), ("uint8",)) for k, size in
                             camera_sizes.items()}}
-        # the largest frame an allowed request needs: its largest array at the batch limit, in its widest dtype
+        # FRAME_BYTES, or the largest frame an allowed request needs if more: its largest array at the batch limit,
+        # in its widest dtype
         widest = {"float32": 4, "float64": 8, "uint8": 1}
-        self.max_frame_bytes = max(HEADER_BYTES, *(max_request_batch * math.prod(shape) * max(widest[d] for d in dtypes)
-                                                   for shape, dtypes in self.expected.values()))
+        self.max_frame_bytes = max(FRAME_BYTES, *(max_request_batch * math.prod(shape) * max(widest[d] for d in dtypes)
+                                                  for shape, dtypes in self.expected.values()))
         self.limits = {"max_batch": max_batch, "max_request_batch": max_request_batch,
                        "max_frame_bytes": self.max_frame_bytes, "max_abs_state": max_abs_state or None}
         self.context = zmq.Context()
@@ -216,8 +221,13 @@ class Server:
         request, or an error reply naming what is wrong (a bad request is answered, never fatal)."""
         rid = None
         try:
+            if len(frames[0]) > HEADER_BYTES:  # not parsed: its id is unread too
+                raise ValueError(f"the header frame is {len(frames[0])} bytes, over the {HEADER_BYTES} this server "
+                                 f"reads (HEADER_BYTES)")
             header = read_header(frames)
             rid = header.get("id")
+            if header.get("info") and len(frames) > 1:
+                raise ValueError(f"the message holds {len(frames)} frames; an info request is its header alone")
             if header.get("info"):
                 self.reply(peer, {"id": rid, "info": {**self.info, "limits": self.limits}})
                 return None

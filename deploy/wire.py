@@ -15,10 +15,10 @@ Policy(obs, nfe, that generator); without it the server's own generator draws.
 
 The header is read on its own (read_header) before the arrays (read_arrays), so that a server can refuse a
 request from what its header declares (a batch over its limit) without touching the arrays' bytes. A server
-bounds each frame's size (ZeroMQ's MAXMSGSIZE): a frame over it is not read, and its sender is disconnected
-unanswered (deploy/serve.py states its bound).
+bounds each frame's size (ZeroMQ's MAXMSGSIZE) at FRAME_BYTES, or more where its largest allowed request needs
+it: a frame over it is not read, and its sender is disconnected unanswered, so a client does not send one.
 
-Exports: DTYPES, pack, read_header, read_arrays, unpack.
+Exports: DTYPES, FRAME_BYTES, pack, read_header, read_arrays, unpack.
 """
 import json
 import math
@@ -26,6 +26,9 @@ import math
 import numpy as np
 
 DTYPES = ("float32", "float64", "uint8")
+FRAME_BYTES = 16 << 20
+"""the frame size a server reads at least (16 MiB): far above what a batch limit of a few hundred observations
+needs, so that a request over that limit reaches the server and is refused by name"""
 
 
 def pack(header, arrays=()):

@@ -1,7 +1,8 @@
 """deploy/serve.py and deploy/client.py on a real loopback socket: replies equal Policy's chunks for the same seeds, batched
-or not; malformed and wrongly shaped requests, observations that are not finite and batches over the request limit get
-error replies naming the field (or the limit) and the server goes on; a frame over the socket's bound is not read;
-requests that wait together are answered by calls of at most --max-batch observations; a client that vanishes costs
+or not; malformed and wrongly shaped requests, messages of more frames than the protocol's, observations that are not
+finite, and batches over the request limit (megabytes of them too)
+get error replies naming the field (or the limit) and the server goes on; a frame over the socket's bound is not read,
+and the client refuses to send one, naming the bound; requests that wait together are answered by calls of at most --max-batch observations; a client that vanishes costs
 nothing; AsyncChunks asks ahead and switches chunks at the right entries. Every wait is bounded, as a failure guard
 only: no assertion counts on how fast the server or the threads run, or in which order requests arrive."""
 import contextlib
@@ -22,6 +23,7 @@ from deploy import serve  # noqa: E402
 from conftest import ROOT, TINY, run  # noqa: E402
 from policy import Policy  # noqa: E402
 from deploy.client import AsyncChunks, PolicyClient, ServerError, pack  # noqa: E402
+from deploy.wire import FRAME_BYTES  # noqa: E402
 
 TIMEOUT = 10.0  # seconds any one reply may take
 
@@ -109,7 +111,13 @@ def test_replies_equal_the_policy_for_the_same_seed_batched_or_not(server, lasa_
                                                                            np.zeros(1, np.uint8)]), "unknown ['front']"),
     (pack({"id": 1, "seed": -4, "obs": {"state": {"shape": [1, 2, 3], "dtype": "float32"}}},
           [np.zeros((1, 2, 3), np.float32)]), "'seed'"),
-])
+    # more frames than the protocol has: the header and one per array (state here), the header alone for info
+    (pack({"id": 1, "obs": {"state": {"shape": [1, 2, 3], "dtype": "float32"}}}, [np.zeros((1, 2, 3), np.float32)])
+     + [b""] * (10 ** 5 - 2), "the header names 1 arrays, the message carries 99999"),
+    ([b'{"id": 1, "info": true}', b""], "holds 2 frames; an info request is its header alone"),
+    ([b'{"id": 1, "info": true}'.ljust(serve.HEADER_BYTES + 1)], "header frame is 65537 bytes, over the 65536"),
+], ids=["not-json", "no-obs", "shape", "dtype", "short", "no-array", "unknown", "seed", "1e5-frames", "info-frames",
+        "long-header"])
 def test_a_bad_request_gets_an_error_naming_it_and_the_server_goes_on(server, frames, named):
     header = raw_request(server.address, frames)
     assert named in header["error"]
@@ -190,14 +198,65 @@ def test_a_batch_over_the_request_limit_gets_an_error_at_once_and_the_next_clien
     assert header["id"] == 7 and "declares a batch of 200000" in header["error"] and "bytes" not in header["error"]
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_batch_over_the_request_limit_of_megabytes_gets_an_error_and_the_server_goes_on(server, dtype):
+    """200,000 LASA state stacks, 4.8 MB in float32 and 9.6 MB in float64, with their bytes: under the socket's
+    frame bound, so that the server reads the request and refuses it by its limit (it got no reply in 10 s)."""
+    state = np.zeros((200000, 2, 3), dtype)
+    assert state.nbytes < server.max_frame_bytes == FRAME_BYTES
+    header = raw_request(server.address, state_request(state, rid=8))
+    assert header["id"] == 8 and "obs['state'] declares a batch of 200000" in header["error"] \
+        and "--max-request-batch = 256" in header["error"]
+    client = PolicyClient(server.address, TIMEOUT)
+    try:
+        with pytest.raises(ServerError, match=r"declares a batch of 200000 .*--max-request-batch = 256"):
+            client(state)
+        assert client(observation()).shape == (1, 16, 3)
+    finally:
+        client.close()
+
+
+class Sent:
+    """A client's socket, keeping the size of the largest frame of every message sent."""
+
+    def __init__(self, socket):
+        self.socket, self.largest = socket, []
+
+    def send_multipart(self, frames):
+        self.largest.append(max(len(f) for f in frames))
+        self.socket.send_multipart(frames)
+
+    def __getattr__(self, name):
+        return getattr(self.socket, name)
+
+
+def test_the_client_refuses_a_frame_over_the_server_bound_before_sending_it(server):
+    """A frame over the bound would not be read (its sender is dropped, unanswered): the client names the bound
+    instead, learning the server's from info() first, and sends nothing of it."""
+    client = PolicyClient(server.address, TIMEOUT)
+    client.socket = Sent(client.socket)
+    try:
+        rows = FRAME_BYTES // (2 * 3 * 4)
+        state = np.zeros((rows + 1, 2, 3), np.float32)  # one observation over the bound
+        with pytest.raises(ValueError, match=rf"obs\['state'\] is {state.nbytes} bytes, over the server's frame bound "
+                                             rf"max_frame_bytes = {FRAME_BYTES}, .* send at most {rows} observations"):
+            client.send(state)
+        assert client.limits["max_frame_bytes"] == FRAME_BYTES
+        assert client.socket.largest == [len(b'{"id": 0, "info": true}')]  # the info request alone
+        assert client(observation()).shape == (1, 16, 3)
+    finally:
+        client.close()
+
+
 def test_a_frame_over_the_socket_bound_is_not_read_and_the_server_goes_on(server):
-    """The bound is what the largest allowed request needs: 256 float64 state stacks (2 x 3), or the header's 64 KiB."""
+    """The bound is FRAME_BYTES (16 MiB), far above what the largest allowed request needs (256 float64 state stacks
+    of 2 x 3): a frame of the bound is read (here a header, refused by its own limit), one byte more is not."""
     from zmq.utils.monitor import recv_monitor_message
     client = PolicyClient(server.address, TIMEOUT)
     try:
         limits = client.info()["limits"]
-        bound = max(serve.HEADER_BYTES, 256 * 2 * 3 * 8)
-        assert limits["max_frame_bytes"] == server.max_frame_bytes == bound
+        bound = FRAME_BYTES
+        assert limits["max_frame_bytes"] == server.max_frame_bytes == bound > 256 * 2 * 3 * 8
         assert limits["max_request_batch"] == 256 and limits["max_batch"] == 8
         largest = raw_request(server.address, state_request(observation(256).astype(np.float64)))
         assert largest["chunk"]["shape"] == [256, 16, 3]  # the largest allowed request fits
@@ -207,7 +266,7 @@ def test_a_frame_over_the_socket_bound_is_not_read_and_the_server_goes_on(server
     def info_request(size):  # an info request padded with spaces (still JSON) to `size` bytes
         return [b'{"id": 3, "info": true}'.ljust(size)]
 
-    assert "info" in raw_request(server.address, info_request(bound))  # a frame of the bound is read
+    assert "header frame is 16777216 bytes" in raw_request(server.address, info_request(bound))["error"]  # read
     socket = zmq.Context.instance().socket(zmq.DEALER)
     socket.setsockopt(zmq.LINGER, 0)
     monitor = socket.get_monitor_socket(zmq.EVENT_DISCONNECTED)
