@@ -16,8 +16,8 @@ eta = 0 for RDP and DP), so the K evaluations are unrolled into the graph, K cop
 on shared weights (K = 1, the default, is RMFP's policy). A sampler that cannot be traced into one graph, one
 that branches in Python on the values of its tensors, is refused with the reason and the line that branches
 (none of this project's today: Sphere.log skips its value test while a graph is traced). The ONNX model
-records the checkpoint's method, manifold, prior, horizons and cameras, and the NFE, in its metadata ("rmfp"
-key, JSON).
+records the checkpoint's method, manifold, prior, horizons and cameras, the NFE and the normaliser's statistics
+(which deploy/serve.py bounds states by), in its metadata ("rmfp" key, JSON).
 
 Exports: Args, PolicyGraph, metadata, example_observation, export_policy, onnx_session, OnnxPolicy, main.
 """
@@ -149,8 +149,10 @@ def export_policy(policy, path, nfe=1, meta=None, optimize=False):
             logging.disable(logging.NOTSET)
     model = program.model_proto
     if meta is not None:
+        # the normaliser's statistics too, which the graph holds as constants: a server bounds z-scores with them
+        statistics = {k: getattr(policy.normalizer, k).tolist() for k in ("mean", "std")}
         entry = model.metadata_props.add()
-        entry.key, entry.value = "rmfp", json.dumps(meta)
+        entry.key, entry.value = "rmfp", json.dumps({**meta, "normalizer": statistics})
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     import onnx

@@ -27,15 +27,18 @@ each is refused by an error reply that names it, and the server goes on:
   - one loop turn reads at most --max-batch messages and runs at most --max-batch observations (or one
     request's), then answers; ZeroMQ's ROUTER reads its peers in turn, so a client's request waits behind at
     most a bounded amount of others' work.
-A state that is not finite in float32, the precision the policy computes in (NaN, inf, or a float64 beyond
-+-3.4e38), gets an error reply naming the field (obs['state']) and where: a sensor fault upstream, which the
-policy would answer with a finite, plausible chunk on its manifold (it does NaN, inf and 1e30 alike).
-A chunk that comes out not finite is refused too. Large finite values pass by default, as the normaliser gives
-no range to hold them to: it z-scores by the training mean and std, and a coordinate that was constant in
-training has its std clamped to 1e-6, so honest noise there reads as a z-score in the thousands (a bound on
-z-scores would refuse it), while no magnitude in the sensor's own units is absurd for every sensor (metres and
-micrometres). --max-abs-state X states that bound for a deployment (for an arm, its joints' range with a
-margin, in the observation's own units): a state with |x| > X is then refused as a sensor fault.
+A state that the policy cannot answer is a sensor fault upstream, which the policy would answer with a finite,
+plausible chunk on its manifold (it does NaN, inf and 1e30 alike); it gets an error reply naming the field
+(obs['state']) and where:
+  - a value not finite in float32, the precision the policy computes in (NaN, inf, or a float64 beyond +-3.4e38);
+  - a value more than --max-state-z (1e3) training standard deviations from the training mean of its coordinate:
+    the normalised state the network sees, far beyond anything it was trained on. A coordinate constant in
+    training has its std clamped to 1e-6, so the bound there is 1e-3 in the sensor's units (the network sees
+    honest noise there as such z-scores too): give such a policy a wider bound, or 0 for none. A graph exported
+    before deploy/export.py kept the statistics has none;
+  - with --max-abs-state X, a value with |x| > X in the observation's own units (for an arm, its joints' range
+    with a margin): no magnitude in a sensor's units is absurd for every sensor, so none is set by default.
+A chunk that comes out not finite is refused too.
 
 Exports: HEADER_BYTES, Args, TorchBackend, OnnxBackend, Server, backend_of, main.
 """
@@ -76,6 +79,9 @@ class Args:
     max_request_batch: int = 256
     """most observations one request may hold: a header declaring more gets an error reply before its arrays are
     read; where such a request needs frames over wire.FRAME_BYTES, the socket's frame bound (MAXMSGSIZE) is that"""
+    max_state_z: float = 1e3
+    """refuse a state more than this many training standard deviations from the training mean of its coordinate,
+    as a sensor fault (0: no such bound; see the module's docstring for coordinates constant in training)"""
     max_abs_state: float = 0.0
     """refuse a state with |x| above this, in the observation's own units, as a sensor fault (0: refuse only what
     is not finite in float32; the server knows no sensor's range, see the module's docstring)"""
@@ -86,12 +92,14 @@ class Args:
 
 
 class TorchBackend:
-    """The PyTorch policy: run(obs, a0, nfe) is Policy.__call__ with a given a_0."""
+    """The PyTorch policy: run(obs, a0, nfe) is Policy.__call__ with a given a_0; statistics is its normaliser's
+    (mean, std) per state coordinate."""
 
     name = "pytorch"
 
     def __init__(self, policy, nfe):
         self.policy, self.nfe = policy, nfe
+        self.statistics = tuple(t.double().cpu().numpy() for t in (policy.normalizer.mean, policy.normalizer.std))
 
     def initial_point(self, batch, generator):
         return self.policy.method.initial_point(self.policy.prior, (batch, self.policy.horizon), generator)
@@ -104,12 +112,16 @@ class TorchBackend:
 
 
 class OnnxBackend:
-    """An exported graph (export.OnnxPolicy); its NFE is fixed."""
+    """An exported graph (export.OnnxPolicy); its NFE is fixed, its statistics those its metadata keeps (None for
+    a graph exported before they were kept)."""
 
     name = "onnxruntime"
 
     def __init__(self, exported):
         self.exported, self.nfe = exported, exported.nfe
+        normalizer = exported.meta.get("normalizer")
+        self.statistics = None if normalizer is None else (np.asarray(normalizer["mean"], np.float64),
+                                                           np.asarray(normalizer["std"], np.float64))
 
     def initial_point(self, batch, generator):
         return self.exported.method.initial_point(self.exported.prior, (batch, self.exported.horizon), generator)
@@ -123,15 +135,18 @@ class OnnxBackend:
 class Server:
     """The request loop on a bound ROUTER socket; serve() until stop() (or `requests` answered, for tests).
 
-    max_batch, max_request_batch and max_abs_state are Args' --max-batch, --max-request-batch and --max-abs-state;
-    max_frame_bytes is the frame bound the socket was given (MAXMSGSIZE)."""
+    max_batch, max_request_batch, max_state_z and max_abs_state are Args' --max-batch, --max-request-batch,
+    --max-state-z and --max-abs-state (max_state_z holds where the backend has statistics); max_frame_bytes is the
+    frame bound the socket was given (MAXMSGSIZE)."""
 
     def __init__(self, backend, info, host="127.0.0.1", port=5555, max_batch=16, seed=0, max_request_batch=256,
-                 max_abs_state=0.0):
+                 max_abs_state=0.0, max_state_z=1e3):
         import zmq
 
         self.zmq, self.backend, self.info, self.max_batch = zmq, backend, info, max_batch
         self.max_request_batch, self.max_abs_state = max_request_batch, max_abs_state
+        self.statistics = getattr(backend, "statistics", None) if max_state_z else None
+        self.max_state_z = max_state_z if self.statistics is not None else 0.0
         self.generator = torch.Generator().manual_seed(seed)
         camera_sizes = {k: tuple(v) for k, v in info["cameras"].items()}
         self.expected = {"state": ((info["horizons"]["observation"], info["obs_dim"]), ("float32", "float64")),
@@ -143,7 +158,8 @@ class Server:
         self.max_frame_bytes = max(FRAME_BYTES, *(max_request_batch * math.prod(shape) * max(widest[d] for d in dtypes)
                                                   for shape, dtypes in self.expected.values()))
         self.limits = {"max_batch": max_batch, "max_request_batch": max_request_batch,
-                       "max_frame_bytes": self.max_frame_bytes, "max_abs_state": max_abs_state or None}
+                       "max_frame_bytes": self.max_frame_bytes, "max_state_z": self.max_state_z or None,
+                       "max_abs_state": max_abs_state or None}
         self.context = zmq.Context()
         self.socket = self.context.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.LINGER, 0)
@@ -204,6 +220,16 @@ class Server:
                 raise ValueError(f"obs[{name!r}] holds {int(bad.sum())} value(s) that are not finite in float32 (NaN, "
                                  f"inf or beyond +-3.4e38), the first at {tuple(map(int, np.argwhere(bad)[0]))}: "
                                  f"a sensor fault is refused, not answered")
+            if self.max_state_z:
+                mean, std = self.statistics
+                far = np.abs((a.astype(np.float64) - mean) / std) > self.max_state_z
+                if far.any():
+                    where = tuple(map(int, np.argwhere(far)[0]))
+                    raise ValueError(f"obs[{name!r}] holds {int(far.sum())} value(s) more than --max-state-z = "
+                                     f"{self.max_state_z:g} training standard deviations from the training mean, the "
+                                     f"first {float(a[where]):g} at {where} (coordinate {where[-1]}: mean "
+                                     f"{mean[where[-1]]:.4g}, std {std[where[-1]]:.4g}): a sensor fault is refused, "
+                                     f"not answered")
             if self.max_abs_state and (big := np.abs(a) > self.max_abs_state).any():
                 raise ValueError(f"obs[{name!r}] holds {int(big.sum())} value(s) beyond --max-abs-state = "
                                  f"{self.max_abs_state:g}, the first {float(a[big][0]):g} at "
@@ -326,9 +352,14 @@ def main(argv=None):
         raise ValueError(f"--max-request-batch must be at least 1, got {args.max_request_batch}")
     if not args.max_abs_state >= 0:
         raise ValueError(f"--max-abs-state must be 0 (no bound) or positive, got {args.max_abs_state}")
+    if not args.max_state_z >= 0:
+        raise ValueError(f"--max-state-z must be 0 (no bound) or positive, got {args.max_state_z}")
     backend, info = backend_of(args)
     server = Server(backend, info, args.host, args.port, args.max_batch, args.seed, args.max_request_batch,
-                    args.max_abs_state)
+                    args.max_abs_state, args.max_state_z)
+    if args.max_state_z and not server.max_state_z:
+        print(f"{args.onnx} keeps no training statistics (exported before deploy/export.py kept them): no "
+              "--max-state-z bound; export it again for one", file=sys.stderr)
     signal.signal(signal.SIGTERM, lambda *_: server.stop())
     print(f"serving {info['method']} ({backend.name}, NFE {backend.nfe}) at {server.address}", flush=True)
     try:

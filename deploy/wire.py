@@ -6,7 +6,8 @@ ZeroMQ multipart messages (the server's ROUTER socket, a client's DEALER):
                             "nfe": int?}
              frames 1..: the raw bytes (C order, little-endian) of each array, in the order of "obs"
              {"id": int, "info": true} asks for the policy's description (horizons, cameras, manifold, ...) and
-             the server's limits: "limits": {"max_batch", "max_request_batch", "max_frame_bytes", "max_abs_state"}
+             the server's limits: "limits": {"max_batch", "max_request_batch", "max_frame_bytes", "max_state_z",
+             "max_abs_state"}
     reply    frame 0: JSON {"id": int, "chunk": {"shape": [B, Tp, D], "dtype": "float64"}}, frame 1: its bytes;
              or {"id": int, "error": "what was wrong"}, or {"id": int, "info": {...}}
 "obs" holds "state" (B, To, obs_dim) and, for a camera policy, one (B, To, H, W, 3) uint8 entry per camera.

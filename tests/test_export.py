@@ -7,7 +7,7 @@ import torch
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
 
-from deploy import export  # noqa: E402
+from deploy import export, serve  # noqa: E402
 from conftest import TINY, run  # noqa: E402
 from manifolds import Euclidean, Power, Product, Sphere  # noqa: E402
 from priors import make_prior  # noqa: E402
@@ -75,6 +75,10 @@ def test_exported_graph_matches_the_policy(tmp_path, name, action, obs_dim, came
     exported = export.OnnxPolicy(path, threads=1)
     assert [i.name for i in exported.session.get_inputs()] == ["state", *(cameras or {}), "a0"]
     assert_parity(policy, exported, action, nfe)
+    # the normaliser's statistics ride in the metadata: the policy server bounds states by them (--max-state-z)
+    statistics = serve.OnnxBackend(exported).statistics
+    for kept, own in zip(statistics, (policy.normalizer.mean, policy.normalizer.std)):
+        np.testing.assert_array_equal(kept, own.double().numpy())
 
 
 class BranchingMethod:

@@ -1,6 +1,6 @@
 """deploy/serve.py and deploy/client.py on a real loopback socket: replies equal Policy's chunks for the same seeds, batched
 or not; malformed and wrongly shaped requests, messages of more frames than the protocol's, observations that are not
-finite, and batches over the request limit (megabytes of them too)
+finite or beyond --max-state-z training standard deviations, and batches over the request limit (megabytes of them too)
 get error replies naming the field (or the limit) and the server goes on; a frame over the socket's bound is not read,
 and the client refuses to send one, naming the bound; requests that wait together are answered by calls of at most --max-batch observations; a client that vanishes costs
 nothing; AsyncChunks asks ahead and switches chunks at the right entries. Every wait is bounded, as a failure guard
@@ -164,13 +164,47 @@ def test_an_observation_that_is_not_finite_gets_an_error_naming_the_field_and_th
         client.close()
 
 
+@pytest.mark.parametrize("value", [1e30, -1e30, 1e6])
+def test_an_absurd_finite_state_gets_an_error_naming_the_field_and_the_server_goes_on(server, value):
+    """Beyond --max-state-z = 1e3 training standard deviations of its coordinate: what the network would see is
+    far beyond anything it was trained on (1e30 got a finite chunk)."""
+    mean, std = server.statistics
+    state = observation(3)
+    state[2, 1, 0] = value
+    header = raw_request(server.address, state_request(state))
+    assert "chunk" not in header
+    assert f"obs['state'] holds 1 value(s) more than --max-state-z = 1000 training standard deviations" in header["error"]
+    assert f"the first {np.float32(value):g} at (2, 1, 0) (coordinate 0: mean {mean[0]:.4g}, std {std[0]:.4g})" \
+        in header["error"]
+    state[2, 1, 0] = mean[0] + 999 * std[0]  # within the bound: answered
+    client = PolicyClient(server.address, TIMEOUT)
+    try:
+        assert client(state).shape == (3, 16, 3)
+        assert client.info()["limits"]["max_state_z"] == 1000
+    finally:
+        client.close()
+
+
+def test_max_state_z_0_lifts_the_bound(lasa_run):
+    backend, info = serve.backend_of(serve.Args(ckpt=str(lasa_run)))
+    with serving(serve.Server(backend, info, port=0, max_state_z=0)) as instance:
+        client = PolicyClient(instance.address, TIMEOUT)
+        try:
+            state = observation()
+            state[0, 0, 0] = 1e30
+            assert client(state).shape == (1, 16, 3)  # the policy answers it, a finite chunk on its manifold
+            assert client.info()["limits"]["max_state_z"] is None
+        finally:
+            client.close()
+
+
 def test_max_abs_state_refuses_a_state_beyond_it_as_a_sensor_fault(lasa_run):
     backend, info = serve.backend_of(serve.Args(ckpt=str(lasa_run)))
     with serving(serve.Server(backend, info, port=0, max_abs_state=10.0)) as instance:
         client = PolicyClient(instance.address, TIMEOUT)
         try:
             state = observation(2)
-            state[0, 1, 0] = -1e30
+            state[0, 1, 0] = -11.0  # some 20 training standard deviations: within --max-state-z, beyond this bound
             with pytest.raises(ServerError, match=r"obs\['state'\] holds 1 value\(s\) beyond --max-abs-state = 10"):
                 client(state)
             state[0, 1, 0] = -9.0  # within the bound: answered
@@ -326,6 +360,8 @@ def test_limits_must_be_positive():
         serve.main(["--ckpt", "unused", "--max-request-batch", "0"])
     with pytest.raises(ValueError, match="--max-abs-state"):
         serve.main(["--ckpt", "unused", "--max-abs-state", "-1"])
+    with pytest.raises(ValueError, match="--max-state-z"):
+        serve.main(["--ckpt", "unused", "--max-state-z", "-1"])
 
 
 class Counting:
