@@ -7,7 +7,8 @@ RealSense D405 (640 x 480 at 30 Hz), each read by its own capture thread that ke
     camera.stop()
 
 A camera stamps its frames with `clock` (time.monotonic); a lock-step simulation (robot/lockstep.py's World) gives
-FakeCameras its simulated clock and keeps their frames itself, starting no thread.
+FakeCameras its simulated clock and keeps their frames itself, starting no thread: latest(..., sleep=world.sleep)
+then waits on that clock, its sleeps running the simulation until a frame falls due.
 
 The SDKs are optional imports: pyrealsense2 (pip install pyrealsense2), pyorbbecsdk (Orbbec's wheel for your
 platform), OpenCV (pip install opencv-python) for any UVC camera; a missing one fails with a message saying
@@ -20,6 +21,8 @@ import threading
 import time
 
 import numpy as np
+
+POLL = 0.005  # s between looks for a frame when latest() waits by sleeping
 
 
 def resize(image, size):
@@ -82,14 +85,22 @@ class Camera:
                 self.frames += 1
                 self._lock.notify_all()
 
-    def latest(self, size=None, max_age=None, wait=1.0, after=None):
+    def latest(self, size=None, max_age=None, wait=1.0, after=None, sleep=None):
         """(stamp, image) of the newest frame, resized to size (H, W) if given; waits up to `wait` s for the first,
-        or for one captured after the stamp `after`, so that two reads never return the same frame. Raises
-        RuntimeError if the capture thread died, no such frame came, or it is older than max_age seconds."""
+        or for one captured after the stamp `after`, so that two reads never return the same frame: on the capture
+        thread's notice, or with `sleep`, on the camera's clock, calling sleep(POLL) between looks (a sleep that
+        moves that clock: time.sleep beside time.monotonic, a lock-step world's). Raises RuntimeError if the
+        capture thread died, no such frame came, or it is older than max_age seconds."""
         after = -np.inf if after is None else after
+
+        def ready():
+            return self.error is not None or self._frame is not None and self._frame[0] > after
+        if sleep is not None:
+            deadline = self.clock() + wait
+            while not ready() and self.clock() < deadline:
+                sleep(min(POLL, deadline - self.clock()))
         with self._lock:
-            self._lock.wait_for(lambda: self.error is not None or self._frame is not None and self._frame[0] > after,
-                                timeout=wait)
+            self._lock.wait_for(ready, timeout=0 if sleep is not None else wait)
             frame, error = self._frame, self.error
         if error is not None:
             raise RuntimeError(f"camera {self.name} failed: {error!r}")

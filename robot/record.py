@@ -133,26 +133,28 @@ def save_lerobot_episode(writer, steps, task):
     return writer.save_episode(arrays, task)
 
 
-def observe(arm, cameras, size, start, previous=None):
+def observe(arm, cameras, size, start, previous=None, sleep=time.sleep):
     """One step of observation begun at `start` (the recording's clock): proprioception and, of each camera, the newest
-    frame captured after the one `previous` step recorded (waiting for it), so that no frame is recorded twice."""
+    frame captured after the one `previous` step recorded, so that no frame is recorded twice; waiting for it up to
+    0.5 s of the cameras' clock by `sleep` (time.sleep beside time.monotonic, or a lock-step world's, which
+    runs the simulation and its cameras meanwhile)."""
     state = arm.state()
     step = {"state": state.proprioception(), "velocity": state.velocities.copy(), "torque": state.torques.copy(),
             "time": np.float64(start)}
     for name, camera in cameras.items():
         after = previous[f"{name}_time"] if previous is not None else None
-        stamp, image = camera.latest(size=size, max_age=0.5, wait=0.5, after=after)
+        stamp, image = camera.latest(size=size, max_age=0.5, wait=0.5, after=after, sleep=sleep)
         step[name], step[f"{name}_time"] = image, np.float64(stamp)
     return step
 
 
 def record_episode(arm, leader, cameras, args, bar=None, clock=time.monotonic, sleep=time.sleep):
     """One episode of args.seconds at args.hz, timed by `clock` and `sleep` (a robot.lockstep.World's: its sleep
-    runs the simulation); returns its steps (dicts of arrays)."""
+    runs the simulation; the cameras' waits sleep by it too); returns its steps (dicts of arrays)."""
     size, period, steps = tuple(args.image_size), 1.0 / args.hz, []
     start = clock()
     for _ in range(int(round(args.seconds * args.hz))):
-        step = observe(arm, cameras, size, start, steps[-1] if steps else None)
+        step = observe(arm, cameras, size, start, steps[-1] if steps else None, sleep)
         if leader is not None:
             action = leader.state().proprioception()
             target = arm.check(action[:6], action[6])  # what the follower is sent, clipped onto the limits

@@ -563,13 +563,20 @@ def test_a_recorded_step_never_repeats_a_camera_frame():
     clock = Clock()
     camera = FakeCamera(lambda: np.zeros((8, 8, 3), np.uint8), fps=1000, name="front", clock=clock)
     camera.capture()
-    first = record.observe(Arm(), {"front": camera}, (8, 8), start=0.0)
+    first = record.observe(Arm(), {"front": camera}, (8, 8), start=0.0, sleep=clock.sleep)
     clock.t += 0.1
+    waited = clock()
     with pytest.raises(RuntimeError, match="camera front gave no new frame within 0.5 s"):
-        record.observe(Arm(), {"front": camera}, (8, 8), start=0.1, previous=first)  # the thread fell behind
-    camera.capture()
-    second = record.observe(Arm(), {"front": camera}, (8, 8), start=0.1, previous=first)
-    assert second["front_time"] > first["front_time"] and second["time"] == 0.1
+        record.observe(Arm(), {"front": camera}, (8, 8), start=0.1, previous=first, sleep=clock.sleep)  # none came
+    assert clock() == pytest.approx(waited + 0.5)  # the wait ran on the test's clock
+    due = clock() + 0.2
+
+    def sleep(seconds):  # the capture thread, on the test's clock: the next frame 0.2 s into the wait
+        clock.sleep(seconds)
+        if clock() >= due and camera.frames == 1:
+            camera.capture()
+    second = record.observe(Arm(), {"front": camera}, (8, 8), start=0.1, previous=first, sleep=sleep)
+    assert due <= second["front_time"] <= due + 0.005 + 1e-9 and second["time"] == 0.1
 
 
 def test_a_camera_that_fails_says_so_and_missing_sdks_say_what_to_install(monkeypatch):
