@@ -31,13 +31,18 @@ V_STEP = damiao.step_of(-50.0, 50.0, 12)  # one level of a frame's velocity on t
 
 
 class Clock:
-    """A simulated clock that the rig moves forward."""
+    """A simulated clock that the rig moves forward: clock() reads it, as time.monotonic; sleep(seconds) moves it
+    on, as time.sleep would, for waits that run nothing else (enable()'s for the motors' answers, which `between`
+    polls)."""
 
     def __init__(self, t=1000.0):
         self.t = t
 
     def __call__(self):
         return self.t
+
+    def sleep(self, seconds):
+        self.t += seconds
 
 
 class TransmitFault:
@@ -75,7 +80,8 @@ class LockStep:
         self.sim = SimArm(f"lockstep-{next(_names)}", clock=self.clock, **sim_options)
         bus = self.sim.host_bus()
         self.bus = TransmitFault(bus) if transmit_fault else bus
-        self.arm = YAM(bus=self.bus, config=self.config, gravity=model, clock=self.clock, close_bus=True)
+        self.arm = YAM(bus=self.bus, config=self.config, gravity=model, clock=self.clock, sleep=self.clock.sleep,
+                       close_bus=True)
         self.trace = [] if trace else None
         if enable:
             self.enable()
@@ -177,6 +183,9 @@ class Threaded:
 
     def _sleep(self, seconds):
         self.sim.poll()  # the motors answer the tick, at its time
+        if threading.current_thread() is not self.arm._thread:  # enable()'s wait for the answers, in the test's thread
+            self.clock.sleep(seconds)
+            return
         with self._turn:
             if not self._free and self._allowed == 0:
                 self._waiting = True

@@ -8,6 +8,9 @@ the registers that the driver's frames and promises rely on are read over the bu
     PMAX, VMAX, TMAX   the ranges the frames are mapped over, equal to robot/damiao.py's MOTORS at the configured
                supply voltage (a 24 V DM4340 maps V over +-8 rad/s, a 48 V one over +-10)
 
+Their waits for the motors' answers run on the driver's `clock` and `sleep` (time.monotonic and time.sleep, or a
+lock-step simulation's, on which a motor that never answers costs the timeout of simulated time and nothing else).
+
 Exports: CHECKED, TIMEOUT_UNIT, read_registers, register_problems, wait_for, answer_problems.
 """
 import time
@@ -19,23 +22,27 @@ from robot import damiao
 CHECKED = ("TIMEOUT", "CTRL_MODE", "PMAX", "VMAX", "TMAX")
 TIMEOUT_UNIT = 50e-6  # s per count of the TIMEOUT register
 MIT_MODE = 1
+POLL = 0.01  # s slept while the bus holds no answer
 
 
-def read_registers(bus, motor_ids, names=CHECKED, between=None, timeout=0.5):
-    """{(motor ID, register name): value} of every register read that was answered within `timeout` seconds;
-    `between`, if given, is called while waiting (a lock-step simulation's poll)."""
+def read_registers(bus, motor_ids, names=CHECKED, between=None, timeout=0.5, clock=time.monotonic, sleep=time.sleep):
+    """{(motor ID, register name): value} of every register read that was answered within `timeout` seconds of
+    `clock`; `between`, if given, is called while waiting (a lock-step simulation's poll)."""
     import can
     numbers = {damiao.REGISTERS[name]: name for name in names}
     for motor_id in motor_ids:
         for number in numbers:
             bus.send(can.Message(arbitration_id=damiao.REGISTER_ID, is_extended_id=False,
                                  data=damiao.register_request(motor_id, damiao.READ, number)))
-    values, deadline = {}, time.monotonic() + timeout
-    while len(values) < len(motor_ids) * len(numbers) and time.monotonic() < deadline:
+    values, deadline = {}, clock() + timeout
+    while len(values) < len(motor_ids) * len(numbers) and clock() < deadline:
         if between is not None:
             between()
-        message = bus.recv(timeout=0.01)
-        answer = damiao.decode_register(message.data) if message is not None and not message.is_extended_id else None
+        message = bus.recv(timeout=0)
+        if message is None:
+            sleep(POLL)
+            continue
+        answer = damiao.decode_register(message.data) if not message.is_extended_id else None
         if answer is not None and answer[0] in motor_ids and answer[2] in numbers and \
                 message.arbitration_id == answer[0] + damiao.REPLY_OFFSET:
             values[answer[0], numbers[answer[2]]] = answer[3]
@@ -81,13 +88,15 @@ def answer_problems(stamps, errors, now, labels, enabled, max_age):
     return problems
 
 
-def wait_for(bus, receive, between, done, timeout):
-    """Hand every frame to receive(message) until done() or `timeout` seconds; `between`, if given, is called
-    while waiting (a lock-step simulation's poll)."""
-    deadline = time.monotonic() + timeout
-    while not done() and time.monotonic() < deadline:
+def wait_for(bus, receive, between, done, timeout, clock=time.monotonic, sleep=time.sleep):
+    """Hand every frame to receive(message) until done() or `timeout` seconds of `clock`; `between`, if given, is
+    called while waiting (a lock-step simulation's poll)."""
+    deadline = clock() + timeout
+    while not done() and clock() < deadline:
         if between is not None:
             between()
-        message = bus.recv(timeout=0.01)
-        if message is not None:
+        message = bus.recv(timeout=0)
+        if message is None:
+            sleep(POLL)
+        else:
             receive(message)

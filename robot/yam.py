@@ -44,7 +44,8 @@ class YAM:
     """The arm on a python-can bus: SocketCAN `channel` (can0), or an existing `bus` (shut down by close() only
     if close_bus); `gravity` q (6,) -> tau (6,), e.g. a MujocoGravity; `bus_clock` the clock of the bus's
     timestamps (default: time.time for the SocketCAN bus opened here, else `clock`); `clock` and `sleep` are the
-    loop thread's time (robot/lockstep.py's Threaded runs it on a simulated clock); see the module docstring."""
+    driver's time, of the loop thread and of enable()'s waits for the motors' answers (robot/lockstep.py runs
+    both on a simulated clock); see the module docstring."""
 
     def __init__(self, channel="can0", bus=None, config=None, gravity=None, clock=time.monotonic, close_bus=False,
                  bus_clock=None, sleep=time.sleep):
@@ -98,7 +99,8 @@ class YAM:
         while self._bus.recv(timeout=0) is not None:  # what came before is no answer to what follows
             pass
         c = self.config
-        values = startup.read_registers(self._bus, MOTOR_IDS, between=between, timeout=c.enable_timeout)
+        values = startup.read_registers(self._bus, MOTOR_IDS, between=between, timeout=c.enable_timeout,
+                                        clock=self.clock, sleep=self._sleep)
         problems = startup.register_problems(values, self.motors, MOTOR_IDS, LABELS, c.motor_timeout)
         if problems:
             raise EnableRefused("enable refused: " + "; ".join(problems))
@@ -333,7 +335,7 @@ class YAM:
             self._send(i, damiao.special(code))
         startup.wait_for(self._bus, lambda message: self._receive(message, checks=False), between,
                          lambda: np.isfinite(self._stamp).all() and (code != damiao.ENABLE or (self._error == 1).all()),
-                         self.config.enable_timeout)
+                         self.config.enable_timeout, self.clock, self._sleep)
 
     def _enable_problems(self, enabled=False):
         c = self.config

@@ -22,7 +22,7 @@ pytest.importorskip("can", reason="robot/ needs python-can: pip install -e '.[ro
 
 import envs  # noqa: E402
 from envs import yam as yam_env  # noqa: E402
-from robot import damiao, record  # noqa: E402
+from robot import damiao, record, startup  # noqa: E402
 from robot.cameras import FakeCamera, RealSense, UVC, Orbbec  # noqa: E402
 from robot.lockstep import Clock, LockStep, Threaded, World, unsafe_frames  # noqa: E402
 from robot.yam import JOINT_LIMITS, ArmConfig, ArmHalted, ArmState, EnableRefused, UnsafeCommand  # noqa: E402
@@ -396,6 +396,21 @@ def test_enable_refuses_replies_stamped_on_another_clock(lockstep):
     rig.arm.bus_clock = lambda: rig.clock() + 5.0  # as a SocketCAN bus's wall-clock stamps read as monotonic
     with pytest.raises(EnableRefused, match="timestamp is 5.000 s old: the bus's timestamps are not on the driver's clock"):
         rig.enable()
+
+
+@pytest.mark.parametrize("kind", ["lockstep", "threaded"])
+@pytest.mark.parametrize("fault, message", [("silent", r"j4 \(0x04\) did not answer the register reads"),
+                                            ("drop", r"no answer from j4 \(0x04\)")])
+def test_enable_waits_for_a_motor_that_does_not_answer_on_the_drivers_clock(request, kind, fault, message):
+    """enable() waits enable_timeout for the answers on the driver's clock and sleep: a silent motor (no register
+    answers) or one whose replies are lost (to the disable frames) is refused after 0.5 s of the rig's clock."""
+    rig = request.getfixturevalue(kind)(enable=False) if kind == "lockstep" else request.getfixturevalue(kind)()
+    rig.sim.inject(fault, motor=3)
+    t0 = rig.clock()
+    with pytest.raises(EnableRefused, match=message):
+        rig.enable()
+    assert 0 <= rig.clock() - t0 - rig.config.enable_timeout <= startup.POLL + 1e-9
+    assert "enable" not in {f["kind"] for f in rig.sim.frames()}
 
 
 def test_enable_refuses_a_joint_beyond_its_limit_naming_it(lockstep):
