@@ -40,7 +40,7 @@ BENCHMARK = ("Angle", "CShape", "GShape", "JShape", "NShape", "PShape", "Sshape"
 SCALE, SUBSAMPLE, LENGTH = 0.08, 5, 200
 To, Tp, Ta = 2, 16, 8
 ACTION_MANIFOLD = Sphere(2)
-EPOCHS = 100  # train.py's default: 2100 steps; Table I's runs took a median 9.4 min (RMF) and 3.6 (RFM) on one loaded thread
+EPOCHS = 100  # train.py's default: 2100 steps of batch 64 (Table I's wall time is in results/table1_lasa.json)
 LAMBDA_SEMI = 5.0  # weight of L_semi in Eq. (12) on this task, the paper's (Sec. III-C); 1 on the other tasks
 DEFAULT_SHAPE = "WShape"
 

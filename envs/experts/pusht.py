@@ -1,6 +1,6 @@
 """A scripted pushing expert for Push-T and the offline generator of its demonstrations.
 
-    python -m envs.experts.pusht [--episodes 200] [--seed 0] [--out data/pusht_expert.npz]   (about 25 s on 1 core)
+    python -m envs.experts.pusht [--episodes 200] [--seed 0] [--out data/pusht_expert.npz]
 
 How the expert works. Every control step (10 Hz) it looks at the pose error of the block: the vector
 from the block's centre of gravity to the goal's, e_p (pixels), and the wrapped angle error e_theta, and
