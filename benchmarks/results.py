@@ -3,20 +3,24 @@
 Every table and figure script ends with `record(name, ...)`, which writes results/<name>.json (atomically): the
 numbers (rows of {method, nfe, metric: value, metric_seeds: [...]}) beside the paper's, the exact commands, the
 full commit the runs were trained at (and whether the tracked files differed from it), the seeds, the budget, the
-episodes, the wall time with the load average during the run, the machine, and a fingerprint of the code the numbers
-depend on: for each file (the method, network, manifold and prior, policy, train.py, eval.py, the run control, the
-task's env module and expert, the script) a hash of its code with docstrings and comments left out, so that a
-reworded docstring changes nothing.
+episodes, the wall time with the load average during the run, the machine, the behaviour probe of each configuration
+its runs trained (benchmarks/probe.py: a short deterministic run through every stage, kept as numbers), and a
+fingerprint of the code the numbers depend on: for each file (the method, network, manifold and prior, policy,
+train.py, eval.py, the run control, the task's env module and expert, the script) a hash of its code with docstrings
+and comments left out.
 
 `python -m benchmarks.results` writes RESULTS.md from results/*.json, a section per file in SECTIONS' order: the
 command, commit, budget, machine and wall time, our table beside the paper's values (mean ± standard deviation over
 training seeds where there are several), the figure, and the notes, whose figures are format fields filled from the
-JSON ("{rows[0][dtw]:.3f}"), never typed. A section whose fingerprint no longer matches the code is marked stale
-with the files that changed; a table of SECTIONS with no result file is listed as not measured at this code.
-`--check` exits 1 when RESULTS.md is not what it would render (a CI test runs it).
+JSON ("{rows[0][dtw]:.3f}"), never typed. A section is marked stale when a probe of its configurations, recomputed
+at today's code, moved beyond probe.TOLERANCE, naming the configuration and the stages; a renamed function, a new
+option left at its default or a reworded docstring move none. A file recorded before the probes is stale when its
+fingerprint no longer matches the code. A table of SECTIONS with no result file is listed as not measured at this
+code. `--check` exits 1 when RESULTS.md is not what it would render (a CI test runs it; it recomputes every probe,
+about a second a configuration).
 
-Exports: ROOT, RESULTS, SECTIONS, CORE, fingerprint, changed_files, LoadSampler, Metric, record, render, Args,
-main.
+Exports: ROOT, RESULTS, SECTIONS, CORE, fingerprint, changed_files, LoadSampler, Metric, record, probe_now,
+moved_probes, stale_notice, dumps, render, Args, main.
 """
 import ast
 import dataclasses
@@ -160,26 +164,41 @@ class Metric:
 
 
 def record(name, *, rows, metrics, commands, seeds, budget, code, paper=(), episodes=None, timing=None, figure=None,
-           notes=(), extra=None, results=RESULTS):
+           notes=(), extra=None, results=RESULTS, configurations=None):
     """Write results/<name>.json; returns its path.
 
     rows: [{"method": str, "nfe": int, <metric key>: mean value, "<key>_seeds": [one value per seed]?, ...}];
     paper: the paper's rows in the same layout; metrics: [Metric]; commands: the exact commands, in order;
     code: the files the numbers depend on (CORE is added); timing: LoadSampler.summary(); notes: sentences whose
-    figures are format fields of this JSON."""
+    figures are format fields of this JSON; configurations: the probe.Configuration of each distinct run (default:
+    those that runs.train_and_eval trained or kept in this process), whose behaviour probes the file keeps."""
     from atomic import write_atomically
+    from benchmarks import probe
+
+    configurations = probe.TRAINED if configurations is None else configurations
 
     files = sorted({*CORE, *code})
     head, dirty = _git("rev-parse", "HEAD"), _git("status", "--porcelain", "--untracked-files=no", "--", *files)
     data = {"name": name, "commit": head, "dirty": bool(dirty), "code": fingerprint(files), "commands": list(commands),
             "seeds": list(seeds), "budget": budget, "episodes": episodes, "metrics": [dataclasses.asdict(m) for m in metrics],
             "rows": list(rows), "paper": list(paper), "timing": timing, "machine": machine(), "figure": figure,
-            "notes": list(notes), "written": time.strftime("%Y-%m-%d %H:%M:%S %Z"), **(extra or {})}
+            "notes": list(notes), "written": time.strftime("%Y-%m-%d %H:%M:%S %Z"), **(extra or {}),
+            "probes": {c.key(): probe_now(c.key()) for c in dict.fromkeys(configurations)}}
     _render_notes(data)  # a note that does not format fails here, not on the page
     path = pathlib.Path(results) / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_atomically(path, lambda f: f.write((json.dumps(data, indent=1) + "\n").encode()))
+    write_atomically(path, lambda f: f.write(dumps(data).encode()))
     return path
+
+
+def dumps(data):
+    """A result file's text: indented JSON, with each configuration's probe on one line of its own."""
+    probes = data.get("probes")
+    text = json.dumps({k: v for k, v in data.items() if k != "probes"}, indent=1)
+    if probes is None:
+        return text + "\n"
+    lines = [f"  {json.dumps(key)}: {json.dumps(value, separators=(', ', ': '))}" for key, value in probes.items()]
+    return text[:-2] + ',\n "probes": {' + ("\n" + ",\n".join(lines) + "\n " if lines else "") + "}\n}\n"
 
 
 def _render_notes(data):
@@ -235,13 +254,49 @@ def shown_path(text, root=None):
     return OUTSIDE_PATH.sub(replace, text)
 
 
+_PROBES = {}
+"""configuration key -> its probe at today's code, computed once per process"""
+
+
+def probe_now(key):
+    """The behaviour probe of a configuration (its key) at today's code (benchmarks/probe.py), memoised."""
+    from benchmarks import probe
+    if key not in _PROBES:
+        _PROBES[key] = probe.probe(probe.Configuration.from_key(key))
+    return _PROBES[key]
+
+
+def moved_probes(data):
+    """{configuration key: the "stage/name" entries of its probe that moved} of a result file's probes."""
+    from benchmarks import probe
+    moved = {key: probe.compare(recorded, probe_now(key)) for key, recorded in data["probes"].items()}
+    return {key: names for key, names in moved.items() if names}
+
+
+def stale_notice(name, data, root=None):
+    """The sentence that marks a section stale, or "" for a current one: by its behaviour probes where the file
+    has them, else (files recorded before the probes, or of no configuration) by its code's fingerprint."""
+    rerun = f"re-run `{SECTIONS.get(name, ('', data['commands'][0]))[1]}` to bring it up to date"
+    if data.get("probes"):
+        moved = moved_probes(data)
+        if not moved:
+            return ""
+        changed = changed_files(data["code"], root)
+        stages = {key: list(dict.fromkeys(name.split("/")[0] for name in names)) for key, names in moved.items()}
+        where = "; ".join(f"`{key}` at {', '.join(stages[key])}" for key in list(moved)[:3])
+        more = f"; and {len(moved) - 3} more configurations" if len(moved) > 3 else ""
+        return (f"**Stale**: the behaviour it was measured on has moved: {where}{more}"
+                + (f" (code changed since: {', '.join(changed)})" if changed else "") + f"; {rerun}.")
+    changed = changed_files(data["code"], root)
+    return f"**Stale**: measured on code that has since changed ({', '.join(changed)}); {rerun}." if changed else ""
+
+
 def section(name, data, root=None):
     title = SECTIONS.get(name, (data.get("title", name),))[0]
-    changed = changed_files(data["code"], root)
+    stale = stale_notice(name, data, root)
     lines = [f"## {title}", ""]
-    if changed:
-        lines += [f"**Stale**: measured on code that has since changed ({', '.join(changed)}); re-run "
-                  f"`{SECTIONS.get(name, ('', data['commands'][0]))[1]}` to bring it up to date.", ""]
+    if stale:
+        lines += [stale, ""]
     elif data.get("dirty"):
         lines += ["**Measured on uncommitted changes** to the files below (the commit does not hold them).", ""]
     timing = data.get("timing") or {}
@@ -273,8 +328,9 @@ def render(results=RESULTS, root=None):
     parts = ["# Results", "",
              "Written by `python -m benchmarks.results` from the result files in `results/`, which the benchmark "
              "scripts write; do not edit it by hand (CI checks it with `--check`). Each section names the commit its "
-             "runs were trained at; one whose code has changed since is marked stale. Earlier, hand-written versions "
-             "of this page are in git's history.", ""]
+             "runs were trained at; one whose measured behaviour has moved since (its behaviour probes, "
+             "benchmarks/probe.py) is marked stale. Earlier, hand-written versions of this page are in git's "
+             "history.", ""]
     if missing:
         parts += ["Not measured at this code yet: " + "; ".join(f"{SECTIONS[n][0]} (`{SECTIONS[n][1]}`)"
                                                                for n in missing) + ".", ""]

@@ -42,8 +42,12 @@ def train_and_eval(folder, train_options, eval_options, epochs):
     """`python train.py *train_options --epochs E --threads 1 --out folder`, then `python eval.py --ckpt
     folder *eval_options --threads 1`; returns the eval JSON and {"train_s", "eval_s", "eval_options"}
     (those of the earlier run for a kept one, or {} if it has none)."""
+    from benchmarks import probe
+
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    nfe = _nfe_of(eval_options)
+    probe.TRAINED.append(probe.configuration_of([*train_options, "--epochs", epochs], nfe))
     scores, times_file = folder / "eval.json", folder / "times.json"
     eval_options = [str(o) for o in eval_options]
     record = json.loads(times_file.read_text()) if times_file.exists() else {}
@@ -62,6 +66,17 @@ def train_and_eval(folder, train_options, eval_options, epochs):
     times["eval_options"] = eval_options
     times_file.write_text(json.dumps(times))
     return json.loads(scores.read_text()), times
+
+
+def _nfe_of(eval_options):
+    """The NFEs of eval.py's options (its default, 1, where --nfe is not given)."""
+    words, nfe = [str(o) for o in eval_options], []
+    if "--nfe" in words:
+        for word in words[words.index("--nfe") + 1:]:
+            if word.startswith("--"):
+                break
+            nfe.append(int(word))
+    return nfe or [1]
 
 
 def evaluate_again(folder, name, nfe, episodes):

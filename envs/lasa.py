@@ -105,9 +105,11 @@ def rollout(policy, starts, length=LENGTH, obs_horizon=To, action_horizon=Ta):
 
 
 def evaluate(policy, options):
-    """Roll the policy out from every demonstration's start and score the paths against the demonstrations."""
-    demos = load_demos(options.data)
-    paths = rollout(policy, demos[:, 0])
+    """Roll the policy out from every demonstration's start and score the paths against the demonstrations;
+    options.episodes takes the first demonstrations only and options.horizon the first points of each (quick
+    looks and tests; the protocol's is every demonstration, whole)."""
+    demos = load_demos(options.data)[:options.episodes, :options.horizon]
+    paths = rollout(policy, demos[:, 0], length=demos.shape[1])
     return {**score(paths, demos), "paths": paths, "demos": demos}
 
 
