@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 import rdp
+import recipes
 import rfmp
 import rmfp
 from checkpoint import load_checkpoint, save_checkpoint  # noqa: F401 (exported)
@@ -126,11 +127,15 @@ class Policy:
 
 def build_net(spec):
     """The PolicyNet described by a checkpoint's 'net' entry (with a "cameras" entry {name: (H, W)} in the
-    vision settings)."""
+    vision settings; a "velocity_skip" entry wraps it in recipes.VelocitySkip)."""
     spec = dict(spec)
     obs_dim, obs_horizon, cameras = spec.pop("obs_dim"), spec.pop("obs_horizon"), spec.pop("cameras", None)
+    skip = spec.pop("velocity_skip", None)
     encoder = VisionEncoder(obs_dim, obs_horizon, cameras) if cameras else StateEncoder(obs_dim, obs_horizon)
-    return PolicyNet(spec.pop("action_dim"), encoder, spec.pop("n_times"), **spec)
+    net = PolicyNet(spec.pop("action_dim"), encoder, spec.pop("n_times"), **spec)
+    if skip is not None:  # train.py --velocity-skip
+        return recipes.VelocitySkip(net, manifold_from_repr(skip["manifold"]), skip["center"])
+    return net
 
 
 def policy_from_checkpoint(checkpoint, ema=True, spacing=None):

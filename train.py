@@ -24,8 +24,9 @@ import torch
 import cli
 import envs
 import presets
+import recipes
 import run_control
-from manifolds import Power
+from manifolds import Power, frechet_mean
 from priors import SPHERE_PRIORS, make_prior, sphere_means
 from checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from policy import METHODS, Normalizer, as_observation, build_net, make_method, select
@@ -87,6 +88,12 @@ class Args:
     weight_velocity: bool | None = None
     """rmfp-v: apply the pole weight w to the velocity head's losses too (default: the task's; the paper weights
     the endpoint head only, Sec. III-B-2)"""
+    recipe: str = "paper"
+    """rmfp-v, rmfp-x1: the training recipe, paper (Algorithm 1 with Sec. III-C's time laws) or one beyond the
+    paper (recipes.py: ema-target, legs4, adaptive, curriculum, aligned, semi-ramp, warm-start, fast; docs/methods.md
+    says what each changes and measured); --preset paper always trains the paper's"""
+    velocity_skip: bool = False
+    """rmfp-v: the velocity head with a skip to the data's Frechet mean, after EDM's c_skip (recipes.VelocitySkip)"""
     ddim_spacing: str = "leading"
     """rdp-eps, rdp-x, dp: the DDIM grid, leading or trailing (docs/methods.md); eval.py can change it"""
     seed: int = 0
@@ -121,6 +128,14 @@ def resolve(args):
         weight_velocity=task.weight_velocity if args.weight_velocity is None else args.weight_velocity)
     if args.prior not in SPHERE_PRIORS:
         raise ValueError(f"--prior must be one of {', '.join(SPHERE_PRIORS)}, got {args.prior!r}")
+    if args.recipe not in recipes.RECIPES:
+        raise ValueError(f"--recipe must be one of {', '.join(recipes.RECIPES)}, got {args.recipe!r}")
+    if args.recipe != "paper" and not args.method.startswith("rmfp"):
+        raise ValueError(f"--recipe {args.recipe} trains RMFP (rmfp-v, rmfp-x1), not --method {args.method}")
+    if args.velocity_skip and args.method != "rmfp-v":
+        raise ValueError(f"--velocity-skip is an option of the velocity head (rmfp-v), not of --method {args.method}")
+    if args.preset == "paper" and (args.recipe != "paper" or args.velocity_skip):
+        raise ValueError("--preset paper trains the paper's recipe: leave out --recipe and --velocity-skip")
     if args.ddim_spacing not in SPACINGS:
         raise ValueError(f"--ddim-spacing must be one of {', '.join(SPACINGS)}, got {args.ddim_spacing!r}")
     at_least_one = {"epochs": args.epochs, "batch_size": args.batch_size, "checkpoint_every": args.checkpoint_every,
@@ -177,8 +192,8 @@ class Objective(torch.nn.Module):
         super().__init__()
         self.net, self.method = net, method
 
-    def forward(self, obs, a0, a1, draws):
-        return self.method.loss(self.net, a0, a1, self.net.encode(obs), draws)
+    def forward(self, obs, a0, a1, draws, recipe=recipes.RECIPES["paper"], progress=0.0, ema=None):
+        return recipes.recipe_loss(recipe, self.method, self.net, a0, a1, self.net.encode(obs), draws, progress, ema)
 
 
 def describe(argv):
@@ -260,8 +275,11 @@ def main(argv=None, on_step=None):
     # the network: the conditional 1-D UNet on the encoded observations (Sec. III-C), and its EMA
     net_spec = {"action_dim": action_dim, "obs_dim": state_obs.shape[-1], "obs_horizon": state_obs.shape[1],
                 "n_times": method.n_times, **dataclasses.asdict(args.net)}
+    if args.velocity_skip:  # recipes.VelocitySkip's centre: the Frechet mean of the demonstrated actions on A
+        net_spec["velocity_skip"] = {"center": frechet_mean(A, chunks[:, 0].cpu()).tolist(), "manifold": repr(M)}
     if isinstance(obs, dict):  # camera frames (N, To, H, W, 3) -> one ResNet-18 per camera
         net_spec["cameras"] = {k: list(v.shape[2:4]) for k, v in obs.items() if k != "state"}
+    recipe = recipes.RECIPES[args.recipe]
     net = build_net(net_spec).to(device)
     ema = copy.deepcopy(net).requires_grad_(False)
     objective = Objective(net, method)
@@ -306,9 +324,11 @@ def main(argv=None, on_step=None):
             order = torch.randperm(n_windows, generator=torch.Generator().manual_seed(args.seed * 1_000_003 + epoch))
             for index in order[offset * global_batch:steps_per_epoch * global_batch].split(global_batch):
                 a0 = method.initial_point(prior, (global_batch, horizon))[mine].to(device)  # (B, Tp, D) on M
-                draws = {k: v[mine].to(device) for k, v in method.draw((global_batch, horizon, action_dim)).items()}
+                progress = step / total_steps  # the recipe's schedules (recipes.py); the paper's has none
+                drawn = recipes.draw(recipe, method, (global_batch, horizon, action_dim), progress)
+                draws = {k: v[mine].to(device) for k, v in drawn.items()}
                 local = index[mine].to(device)
-                loss, parts = objective(select(obs, local), a0, chunks[local], draws)
+                loss, parts = objective(select(obs, local), a0, chunks[local], draws, recipe, progress, ema)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
