@@ -2,12 +2,13 @@
 
 Every table and figure script ends with `record(name, ...)`, which writes results/<name>.json (atomically): the
 numbers (rows of {method, nfe, metric: value, metric_seeds: [...]}) beside the paper's, the exact commands, the
-full commit the runs were trained at (and whether the tracked files differed from it), the seeds, the budget, the
-episodes, the wall time with the load average during the run, the machine, the behaviour probe of each configuration
-its runs trained (benchmarks/probe.py: a short deterministic run through every stage, kept as numbers), and a
-fingerprint of the code the numbers depend on: for each file (the method, network, manifold and prior, policy,
-train.py, eval.py, the run control, the task's env module and expert, the script) a hash of its code with docstrings
-and comments left out.
+full commit it was recorded at and those its runs were trained at (each run folder's times.json keeps its own, so
+that a table re-recorded from kept runs names theirs; and whether the tracked files differed), the seeds, the
+budget, the episodes, the wall time with the load average (of the runs, from their times.json, where it has runs;
+else of the script), the machine, the behaviour probe of each configuration its runs trained (benchmarks/probe.py: a
+short deterministic run through every stage, kept as numbers), and a fingerprint of the code the numbers depend on:
+for each file (the method, network, manifold and prior, policy, train.py, eval.py, the run control, the task's env
+module and expert, the script) a hash of its code with docstrings and comments left out.
 
 `python -m benchmarks.results` writes RESULTS.md from results/*.json, a section per file in SECTIONS' order: the
 command, commit, budget, machine and wall time, our table beside the paper's values (mean ± standard deviation over
@@ -19,8 +20,8 @@ fingerprint no longer matches the code. A table of SECTIONS with no result file 
 code. `--check` exits 1 when RESULTS.md is not what it would render (a CI test runs it; it recomputes every probe,
 about a second a configuration).
 
-Exports: ROOT, RESULTS, SECTIONS, CORE, fingerprint, changed_files, LoadSampler, Metric, record, probe_now,
-moved_probes, stale_notice, dumps, render, Args, main.
+Exports: ROOT, RESULTS, SECTIONS, CORE, fingerprint, changed_files, git_state, LoadSampler, Metric, record,
+trained_at, probe_now, moved_probes, stale_notice, dumps, render, Args, main.
 """
 import ast
 import dataclasses
@@ -111,6 +112,11 @@ def _git(*args):
         return ""
 
 
+def git_state(files=()):
+    """(the full commit of HEAD, the tracked files that differ from it: of `files`, or all where none are named)."""
+    return _git("rev-parse", "HEAD"), _git("diff", "--name-only", "HEAD", "--", *files).split()
+
+
 class LoadSampler:
     """The machine's 1-minute load average sampled every `every` seconds on a thread while a run lasts, and its
     wall time: with LoadSampler() as load: ...; load.summary() -> {"wall_s", "load_average": {min, mean, max}}."""
@@ -164,31 +170,61 @@ class Metric:
 
 
 def record(name, *, rows, metrics, commands, seeds, budget, code, paper=(), episodes=None, timing=None, figure=None,
-           notes=(), extra=None, results=RESULTS, configurations=None):
+           notes=(), extra=None, results=RESULTS, configurations=None, runs=None):
     """Write results/<name>.json; returns its path.
 
     rows: [{"method": str, "nfe": int, <metric key>: mean value, "<key>_seeds": [one value per seed]?, ...}];
     paper: the paper's rows in the same layout; metrics: [Metric]; commands: the exact commands, in order;
     code: the files the numbers depend on (CORE is added); timing: LoadSampler.summary(); notes: sentences whose
     figures are format fields of this JSON; configurations: the probe.Configuration of each distinct run (default:
-    those that runs.train_and_eval trained or kept in this process), whose behaviour probes the file keeps."""
+    those that runs.train_and_eval trained or kept in this process), whose behaviour probes the file keeps; runs:
+    the run folders (default: those that runs.train_and_eval trained or kept in this process), whose times.json
+    give the commits the runs were trained at (trained_at) and the timing, the sum of their wall times, with timing
+    kept as this recording's (recording); without runs, the timing is this recording's."""
     from atomic import write_atomically
-    from benchmarks import probe
+    from benchmarks import probe, runs as run_files
 
     configurations = probe.TRAINED if configurations is None else configurations
+    folders = list(dict.fromkeys(run_files.FOLDERS if runs is None else runs))
 
     files = sorted({*CORE, *code})
-    head, dirty = _git("rev-parse", "HEAD"), _git("status", "--porcelain", "--untracked-files=no", "--", *files)
-    data = {"name": name, "commit": head, "dirty": bool(dirty), "code": fingerprint(files), "commands": list(commands),
-            "seeds": list(seeds), "budget": budget, "episodes": episodes, "metrics": [dataclasses.asdict(m) for m in metrics],
-            "rows": list(rows), "paper": list(paper), "timing": timing, "machine": machine(), "figure": figure,
-            "notes": list(notes), "written": time.strftime("%Y-%m-%d %H:%M:%S %Z"), **(extra or {}),
+    head, changed = git_state(files)
+    trained = trained_at(folders, files) if folders else {"timing": timing}
+    data = {"name": name, "commit": head, "dirty": bool(changed), **{k: v for k, v in trained.items() if k != "timing"},
+            "code": fingerprint(files), "commands": list(commands), "seeds": list(seeds), "budget": budget,
+            "episodes": episodes, "metrics": [dataclasses.asdict(m) for m in metrics], "rows": list(rows),
+            "paper": list(paper), "timing": trained["timing"], **({"recording": timing} if folders else {}),
+            "machine": machine(), "figure": figure, "notes": list(notes),
+            "written": time.strftime("%Y-%m-%d %H:%M:%S %Z"), **(extra or {}),
             "probes": {c.key(): probe_now(c.key()) for c in dict.fromkeys(configurations)}}
     _render_notes(data)  # a note that does not format fails here, not on the page
     path = pathlib.Path(results) / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     write_atomically(path, lambda f: f.write(dumps(data).encode()))
     return path
+
+
+def trained_at(folders, files):
+    """What the run folders' times.json (benchmarks/runs.py) say of their training: {"trained_at": [{"commit" (None
+    where a folder does not say), "dirty" (whether one of `files` differed from it), "runs"}], "timing": {"wall_s":
+    the sum of the runs' wall times (training, evaluations), "load_average": over their trainings, "runs": how many
+    were summed}}."""
+    commits, walls, loads = {}, [], []
+    for folder in folders:
+        path = pathlib.Path(folder) / "times.json"
+        times = json.loads(path.read_text()) if path.exists() else {}
+        entry = commits.setdefault(times.get("commit"), {"commit": times.get("commit"), "dirty": False, "runs": 0})
+        entry["runs"] += 1
+        entry["dirty"] |= bool(set(times.get("dirty") or ()) & set(files))
+        seconds = [v for k, v in times.items() if k.endswith("_s") and isinstance(v, (int, float))]
+        walls += [sum(seconds)] if seconds else []
+        loads += [(times["load_average"], times.get("train_s") or 0)] if times.get("load_average") else []
+    weight = sum(w for _, w in loads)  # the mean over the trainings' time, or over the runs where none says
+    load = {"min": min(a["min"] for a, _ in loads), "max": max(a["max"] for a, _ in loads),
+            "mean": (sum(a["mean"] * w for a, w in loads) / weight if weight
+                     else statistics.fmean(a["mean"] for a, _ in loads))} if loads else None
+    return {"trained_at": list(commits.values()),
+            "timing": {"wall_s": round(sum(walls), 1), "load_average": load, "runs": len(walls)}}
 
 
 def dumps(data):
@@ -291,25 +327,43 @@ def stale_notice(name, data, root=None):
     return f"**Stale**: measured on code that has since changed ({', '.join(changed)}); {rerun}." if changed else ""
 
 
+def _commits(data):
+    """Where the section's numbers come from: `commit X` (the recording's); with runs, the commits they were trained
+    at, and the recording's where it is none of them."""
+    if "trained_at" not in data:
+        return f"commit `{data['commit']}`"
+    several = len(data["trained_at"]) > 1
+    named = [(f"`{t['commit']}`" if t["commit"] else "a commit its run folders do not name")
+             + (f" ({t['runs']} run{'s' * (t['runs'] != 1)})" if several or not t["commit"] else "")
+             for t in data["trained_at"]]
+    text = "trained at " + (", ".join(named[:-1]) + " and " if several else "") + named[-1]
+    return text + ("" if data["commit"] in {t["commit"] for t in data["trained_at"]}
+                   else f"; recorded at `{data['commit']}`")
+
+
 def section(name, data, root=None):
     title = SECTIONS.get(name, (data.get("title", name),))[0]
     stale = stale_notice(name, data, root)
     lines = [f"## {title}", ""]
     if stale:
         lines += [stale, ""]
-    elif data.get("dirty"):
+    elif data.get("dirty") or any(t["dirty"] for t in data.get("trained_at", ())):
         lines += ["**Measured on uncommitted changes** to the files below (the commit does not hold them).", ""]
     timing = data.get("timing") or {}
     load = timing.get("load_average")
+    summed = f"{timing.get('runs')} runs'" if timing.get("runs") != 1 else "1 run's"
     commands, budget = [shown_path(c, root) for c in data["commands"]], shown_path(data["budget"], root)
     lines += ["Commands:", "", "```", *commands, "```", "",
               *(["(<elsewhere>/NAME: a file outside the repository; docs/usage.md says where to download it.)", ""]
                 if "<elsewhere>/" in "".join(commands) + budget else []),
-              f"- commit `{data['commit']}`; seeds {', '.join(map(str, data['seeds']))}; budget: {budget}"
+              f"- {_commits(data)}; seeds {', '.join(map(str, data['seeds']))}; budget: {budget}"
               + (f"; {data['episodes']} episodes per score" if data.get("episodes") else ""),
               f"- {data['machine']['cpus']} CPUs ({data['machine']['processor']}), torch {data['machine']['torch']}"
               + (f"; wall time {timing['wall_s'] / 60:.1f} min" if timing.get("wall_s") else "")
-              + (f", load average {load['min']:.1f}–{load['max']:.1f} (mean {load['mean']:.1f})" if load else ""),
+              + (f", the sum over its {summed} training and evaluation (their run folders' times.json)"
+                 if timing.get("wall_s") and timing.get("runs") else "")
+              + (f", load average {load['min']:.1f}–{load['max']:.1f} (mean {load['mean']:.1f})" if load else "")
+              + (" during their training" if load and timing.get("runs") else ""),
               "", "Ours" + (", the paper's in brackets" if data.get("paper") else "") +
               (" (mean ± standard deviation over the training seeds)" if len(data["seeds"]) > 1 and any(
                   key.endswith("_seeds") for row in data["rows"] for key in row) else "") + ":", "",

@@ -6,9 +6,11 @@ the table scripts share to write their result files (benchmarks/results.py).
 
 A run whose eval.json was written at `epochs` with the same evaluation options is kept as it is; a trained
 one asked for other evaluation options (more episodes, other NFE) is evaluated again without retraining; an
-unfinished one resumes from its checkpoint. The output of both scripts goes to folder/log.txt; their wall
-times and the evaluation options go to folder/times.json. evaluate_again scores a trained run once more, into its
-own file beside eval.json (a second, larger evaluation that leaves the table's own untouched).
+unfinished one resumes from its checkpoint. The output of both scripts goes to folder/log.txt; the commit the run
+was trained at, the load average during its training, the wall times and the evaluation options go to
+folder/times.json, from which record() takes them (a table re-recorded from kept runs names the runs' commits and
+time, not its own). evaluate_again scores a trained run once more, into its own file beside eval.json (a second,
+larger evaluation that leaves the table's own untouched), and adds its wall time to times.json.
 
 For the result files: command_line (the exact command that ran), example_commands (a run's train.py and eval.py
 as a user types them), seeded_row (a row's mean over seeds beside the per-seed values), budget_of (the training
@@ -25,6 +27,8 @@ import subprocess
 import sys
 import time
 
+from benchmarks import results as result_files
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 DEFAULT_RESULTS = "results"
 """the folder of the result files that RESULTS.md is rendered from (benchmarks/results.py), relative to ROOT"""
@@ -38,14 +42,22 @@ def run_commands(folder, train_options, eval_options, epochs, python=sys.executa
     return train, evaluate
 
 
+FOLDERS = []
+"""the run folders that train_and_eval trained or kept in this process, in order: whose times.json record() reads by
+default (benchmarks/results.py)"""
+
+
 def train_and_eval(folder, train_options, eval_options, epochs):
     """`python train.py *train_options --epochs E --threads 1 --out folder`, then `python eval.py --ckpt
-    folder *eval_options --threads 1`; returns the eval JSON and {"train_s", "eval_s", "eval_options"}
-    (those of the earlier run for a kept one, or {} if it has none)."""
+    folder *eval_options --threads 1`; returns the eval JSON and folder/times.json's record of the run:
+    {"commit" (HEAD when its training started), "dirty" (the tracked files that differed from it), "resumed",
+    "train_s", "load_average" (during the training), "eval_s", "eval_options"}, those of the earlier run for a kept
+    one ({} if it has none; a run trained before times.json kept the commit has only the times)."""
     from benchmarks import probe
 
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    FOLDERS.append(folder)
     nfe = _nfe_of(eval_options)
     probe.TRAINED.append(probe.configuration_of([*train_options, "--epochs", epochs], nfe))
     scores, times_file = folder / "eval.json", folder / "times.json"
@@ -56,13 +68,18 @@ def train_and_eval(folder, train_options, eval_options, epochs):
         return json.loads(scores.read_text()), record
     begun = any((folder / name).exists() for name in ("ckpt", "ckpt.pt"))  # ckpt.pt: the former layout
     train_cmd, eval_cmd = run_commands(folder, train_options, eval_options, epochs, resume=begun)
-    commands = ([] if trained else [("train_s", train_cmd)]) + [("eval_s", eval_cmd)]
-    times = {"train_s": record["train_s"]} if trained and "train_s" in record else {}
+    # a trained run evaluated again keeps what its training was
+    times = {k: v for k, v in record.items() if k not in ("eval_s", "eval_options")} if trained else {}
     with open(folder / "log.txt", "a") as log:
-        for name, cmd in commands:
-            start = time.time()
-            subprocess.run(cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
-            times[name] = time.time() - start
+        if not trained:
+            commit, dirty = result_files.git_state()
+            with result_files.LoadSampler() as load:
+                subprocess.run(train_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
+            times = {"commit": commit, "dirty": dirty, "resumed": begun, "train_s": load.wall_s,
+                     "load_average": load.summary()["load_average"]}
+        start = time.time()
+        subprocess.run(eval_cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
+        times["eval_s"] = time.time() - start
     times["eval_options"] = eval_options
     times_file.write_text(json.dumps(times))
     return json.loads(scores.read_text()), times
@@ -97,7 +114,10 @@ def evaluate_again(folder, name, nfe, episodes):
     start = time.time()
     with open(folder / "log.txt", "a") as log:
         subprocess.run(cmd, cwd=ROOT, stdout=log, stderr=log, check=True)
-    return json.loads(scores.read_text()), time.time() - start
+    seconds, times_file = time.time() - start, folder / "times.json"
+    if times_file.exists():  # the run's wall time counts this evaluation too
+        times_file.write_text(json.dumps({**json.loads(times_file.read_text()), f"{name}_s": seconds}))
+    return json.loads(scores.read_text()), seconds
 
 
 def _shown(arg):

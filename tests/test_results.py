@@ -1,6 +1,6 @@
 """benchmarks/results.py: RESULTS.md is what results/*.json render; the code fingerprint ignores docstrings and comments
 and nothing else; a section whose code changed is shown as stale with the files; notes take their figures from the
-JSON."""
+JSON; a table written from kept runs names the commits and time of their training (their times.json)."""
 import json
 
 import pytest
@@ -46,7 +46,7 @@ def written(tmp_path, monkeypatch, notes=()):
                           commands=["python -m benchmarks.lasa_table"], seeds=[0, 1], budget="100 epochs",
                           code=["m.py"], paper=[{"method": "RMF-x1", "nfe": 1, "dtw": 0.022}], notes=notes,
                           timing={"wall_s": 600.0, "load_average": {"min": 1.0, "mean": 1.5, "max": 2.0}},
-                          results=tmp_path / "results")
+                          results=tmp_path / "results", runs=[])  # no runs: the timing and commit are its own
     return path, code
 
 
@@ -82,3 +82,57 @@ def test_paths_outside_the_repository_are_shown_by_their_name():
                                         f"{root / 'results'} --json <elsewhere>/e.json; demonstrations <elsewhere>/d.hdf5, "
                                         "data/kitchen_expert.hdf5")
     assert results.shown_path("python -m benchmarks.lasa_table --jobs 2") == "python -m benchmarks.lasa_table --jobs 2"
+
+
+def test_a_table_re_recorded_from_a_kept_run_names_the_commit_and_time_the_run_was_trained_at(tmp_path, monkeypatch):
+    """train_and_eval keeps in the run folder the commit its run trained at and its times; a table written later from
+    the kept run (here: after the run's times.json is made to say another commit) takes them from there, not from
+    the re-recording, and the page says so."""
+    from benchmarks import runs
+    from conftest import TINY
+
+    monkeypatch.setattr(runs, "FOLDERS", [])
+    folder = tmp_path / "run"
+    options = (["--task", "lasa", "--method", "rfmp", "--data", "CShape", *TINY, "--max-steps", "2"], ["--nfe", 1], 1)
+    _, times = runs.train_and_eval(folder, *options)
+    head, _ = results.git_state()
+    assert times["commit"] == head and len(head) == 40 and times["train_s"] > 0 and times["eval_s"] > 0
+    assert json.loads((folder / "times.json").read_text()) == times and times["load_average"]["max"] >= 0
+    earlier = {**times, "commit": "1" * 40, "dirty": ["rmfp.py"], "train_s": 500.0, "eval_s": 100.0,
+               "load_average": {"min": 1.0, "mean": 1.5, "max": 2.0}}
+    (folder / "times.json").write_text(json.dumps(earlier))
+    assert runs.train_and_eval(folder, *options)[1] == earlier  # kept: neither trained nor evaluated again
+    path = results.record("table1_lasa", rows=[{"method": "RFM", "nfe": 1, "dtw": 0.1}],
+                          metrics=[results.Metric("dtw", "DTW")], commands=["python -m benchmarks.lasa_table"],
+                          seeds=[0], budget="2 steps", code=["envs/lasa.py"], configurations=[],
+                          timing={"wall_s": 0.4, "load_average": None}, results=tmp_path / "results")
+    data = json.loads(path.read_text())
+    assert data["trained_at"] == [{"commit": "1" * 40, "dirty": True, "runs": 1}] and data["commit"] == head
+    assert data["timing"] == {"wall_s": 600.0, "load_average": earlier["load_average"], "runs": 1}
+    assert data["recording"] == {"wall_s": 0.4, "load_average": None}
+    page = results.section("table1_lasa", data)
+    assert f"- trained at `{'1' * 40}`; recorded at `{head}`; seeds 0" in page
+    assert ("wall time 10.0 min, the sum over its 1 run's training and evaluation (their run folders' times.json), "
+            "load average 1.0–2.0 (mean 1.5) during their training") in page
+    assert "**Measured on uncommitted changes**" in page  # rmfp.py, one of the files the numbers depend on, differed
+
+
+def test_runs_at_several_commits_are_each_named_with_their_count_and_the_wall_time_is_their_sum(tmp_path):
+    folders = []
+    for i, (commit, seconds) in enumerate([("a" * 40, 60.0), ("b" * 40, 120.0), ("a" * 40, 30.0), (None, 90.0)]):
+        folders.append(tmp_path / str(i))
+        folders[-1].mkdir()
+        times = {"train_s": seconds, "eval_s": 10.0, "eval_500_s": 5.0, "eval_options": ["--nfe", "1"]}
+        if commit:
+            times.update(commit=commit, dirty=["README.md"], load_average={"min": i, "mean": i + 0.5, "max": i + 1})
+        (folders[-1] / "times.json").write_text(json.dumps(times))
+    facts = results.trained_at(folders, ["rmfp.py"])
+    assert facts["trained_at"] == [{"commit": "a" * 40, "dirty": False, "runs": 2},
+                                   {"commit": "b" * 40, "dirty": False, "runs": 1},
+                                   {"commit": None, "dirty": False, "runs": 1}]
+    assert facts["timing"]["wall_s"] == 60 + 120 + 30 + 90 + 4 * 15 and facts["timing"]["runs"] == 4
+    load = facts["timing"]["load_average"]  # over the three trainings that kept it, weighted by their time
+    assert (load["min"], load["max"]) == (0, 3) and load["mean"] == pytest.approx((60 * .5 + 120 * 1.5 + 30 * 2.5) / 210)
+    data = {"commit": "c" * 40, **facts}
+    assert results._commits(data) == (f"trained at `{'a' * 40}` (2 runs), `{'b' * 40}` (1 run) and a commit its run "
+                                      f"folders do not name (1 run); recorded at `{'c' * 40}`")
