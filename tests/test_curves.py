@@ -1,11 +1,12 @@
-"""The training curves (curves.py); train.py's use of them is tested in tests/test_train_eval.py. The clock is a
-fake one: no number here depends on the machine's speed."""
+"""The training curves (curves.py) and their figure (benchmarks/curves.py); train.py's use of them is tested in
+tests/test_train_eval.py. The clock is a fake one: no number here depends on the machine's speed."""
 import os
 
 import pytest
 import torch
 
 import curves
+from conftest import run
 
 
 class Clock:
@@ -81,3 +82,13 @@ def test_a_crash_while_the_header_grows_keeps_the_earlier_rows(tmp_path, monkeyp
     assert [(r["step"], r["anchor"]) for r in curves.read(tmp_path / curves.FILE)] == [(1, 1.0), (2, 2.0)]
     assert [p.name for p in tmp_path.iterdir() if p.is_file()] == [curves.FILE]  # no temporary file left
     log.close()
+
+
+def test_the_curves_script_draws_two_runs(tmp_path):
+    write(tmp_path / "rmfp", 0, 6)
+    write(tmp_path / "rfmp", 0, 4, parts=lambda step: {"rcfm": 1 / step})
+    out = tmp_path / "curves.png"
+    run("-m", "benchmarks.curves", "--runs", str(tmp_path / "rmfp"), str(tmp_path / "rfmp"), "--out", str(out))
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    result = run("-m", "benchmarks.curves", "--runs", str(tmp_path / "none"), "--out", str(out), check=False)
+    assert result.returncode and "no curves.csv" in result.stderr and "Traceback" not in result.stderr
