@@ -1,12 +1,13 @@
 """Run control, kept out of the paper's steps: torch's threads, the processes under torchrun (DDP), a stop on
-Ctrl-C or SIGTERM, the progress bar and the checkpoint cadence of the training loop, and what --resume may change.
-train.py and eval.py import it; it imports nothing of the project.
+Ctrl-C or SIGTERM, the progress bar, the training curves' and the checkpoint's cadence of the training loop, and
+what --resume may change. train.py and eval.py import it; it imports nothing of the project (train.py hands it the
+curves, curves.Curves).
 
     loop = TrainingLoop(first, last, save, ...)        # train.py's loop, one call of loop.done per step
     with loop:
         while ...:
             ... one step of Algorithm 1 ...
-            if loop.done(step, parts):                # bar, stop request, checkpoint when due
+            if loop.done(step, parts):                # bar, curves, stop request, checkpoint when due
                 break
     loop.finish(argv)                                 # the stop's resume command (exit 130) or the summary
 
@@ -23,7 +24,8 @@ import torch
 from tqdm import tqdm
 
 TORCH_THREADS = torch.get_num_threads()  # torch's default, one per core
-RESUMABLE = ("resume", "max_steps", "threads", "checkpoint_every", "device")  # options that may change on --resume
+# the options that may change on --resume
+RESUMABLE = ("resume", "max_steps", "threads", "checkpoint_every", "log_every", "device")
 FIRST_CHECKPOINT = 50  # steps: a short or interrupted first run still leaves a checkpoint
 
 
@@ -91,27 +93,36 @@ class StopRequest:
 
 
 class TrainingLoop:
-    """What happens around each training step: the progress bar (rank 0's), a stop request agreed by every
-    process, the checkpoint every `checkpoint_every` steps, at FIRST_CHECKPOINT, at the last step and at a stop.
-    `on_step(step)`, if given, is called after each step before the stop request is read: a test's hook (it may
-    send the process a signal at a known step)."""
+    """What happens around each training step: the progress bar (rank 0's), a row of the training curves (rank 0's)
+    when `curves` (curves.Curves, or None) has one due, a stop request agreed by every process, the checkpoint every
+    `checkpoint_every` steps, at FIRST_CHECKPOINT, at the last step and at a stop. `learning_rate()` gives the rate
+    the next step will use (the optimiser's), for the curves. `on_step(step)`, if given, is called after each step
+    before the stop request is read: a test's hook (it may send the process a signal at a known step)."""
 
-    def __init__(self, first, last, save, checkpoint_every, desc, rank=0, world=1, device="cpu", on_step=None):
+    def __init__(self, first, last, save, checkpoint_every, desc, rank=0, world=1, device="cpu", on_step=None,
+                 curves=None, learning_rate=None):
         self.first, self.last, self.save, self.every = first, last, save, checkpoint_every
         self.rank, self.world, self.device, self.on_step = rank, world, device, on_step
         self.desc, self.stopped, self.step = desc, None, first
+        self.curves, self.learning_rate = curves if rank == 0 else None, learning_rate
 
     def __enter__(self):
         self.request = StopRequest().__enter__()
         self.bar = tqdm(total=self.last, initial=self.first, desc=self.desc, unit="step", dynamic_ncols=True,
                         disable=self.rank != 0)
         self.start = time.time()
+        if self.curves is not None:
+            self.curves.open(self.first)
+        self.lr = self.learning_rate() if self.learning_rate else None  # the rate of step first + 1
         return self
 
     def done(self, step, parts):
         """After step `step` (counted from 1): True when the loop ends here (the last step, or a stop)."""
         self.step = step
         self.bar.set_postfix({k: f"{v.item():.4f}" for k, v in parts.items()}, refresh=False)
+        lr, self.lr = self.lr, self.learning_rate() if self.learning_rate else None  # this step's, the next one's
+        if self.curves is not None and self.curves.due(step, self.last):  # before the checkpoint: its rows are kept
+            self.curves.log(step, lr, parts)
         if step < self.last:
             self.bar.update()
         else:  # close() draws the last line: once, not twice
@@ -125,6 +136,8 @@ class TrainingLoop:
 
     def __exit__(self, *exc):
         self.bar.close()
+        if self.curves is not None:
+            self.curves.close()
         self.request.__exit__(*exc)
 
     def finish(self, argv, path):

@@ -29,6 +29,7 @@ import run_control
 from manifolds import Power, frechet_mean
 from priors import SPHERE_PRIORS, make_prior, sphere_means
 from checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
+from curves import Curves
 from policy import METHODS, Normalizer, as_observation, build_net, make_method, select
 from rdp import SPACINGS
 
@@ -104,6 +105,10 @@ class Args:
     """continue the run from the checkpoint in the run folder"""
     checkpoint_every: int = 500
     """steps between checkpoints"""
+    log_every: int = 50
+    """steps between the rows of the training curves, <run>/curves.csv (the loss terms, the learning rate, the
+    seconds; the run's last step has one too) and TensorBoard's events in <run>/tensorboard/ when tensorboard is
+    installed (curves.py); they change nothing the training computes"""
     threads: int | None = None
     """torch CPU threads (default: 1 while other work keeps the machine's cores busy, else torch's; see
     run_control.set_threads)"""
@@ -139,7 +144,7 @@ def resolve(args):
     if args.ddim_spacing not in SPACINGS:
         raise ValueError(f"--ddim-spacing must be one of {', '.join(SPACINGS)}, got {args.ddim_spacing!r}")
     at_least_one = {"epochs": args.epochs, "batch_size": args.batch_size, "checkpoint_every": args.checkpoint_every,
-                    "max_steps": args.max_steps, "threads": args.threads}
+                    "log_every": args.log_every, "max_steps": args.max_steps, "threads": args.threads}
     for name, value in at_least_one.items():
         if value is not None and value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
@@ -314,7 +319,8 @@ def main(argv=None, on_step=None):
     # the loop: one step of Algorithm 1 per batch, then the EMA of the weights
     last = total_steps if args.max_steps is None else min(total_steps, args.max_steps)
     loop = run_control.TrainingLoop(step, last, save, args.checkpoint_every, f"{args.method} {task.run_name(options)}",
-                                    rank, world, device, on_step)
+                                    rank, world, device, on_step, curves=Curves(folder, args.log_every),
+                                    learning_rate=lambda: optimizer.param_groups[0]["lr"])
     mine = slice(rank, None, world)  # this process's share of a global batch, as torch's DistributedSampler splits
     net.train()
     with loop:

@@ -13,6 +13,7 @@ import torch
 
 import checkpoint
 import cli
+import curves
 import policy
 import run_control
 import train
@@ -113,7 +114,8 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     monkeypatch.setattr(torch, "save", crash)
     with pytest.raises(KeyboardInterrupt):
         policy.save_checkpoint(tmp_path / "ckpt", {**state, "step": 3})
-    assert policy.load_checkpoint(tmp_path / "ckpt")["step"] == 2 and [p.name for p in tmp_path.iterdir()] == ["ckpt"]
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name not in (curves.FILE, "tensorboard"))
+    assert policy.load_checkpoint(tmp_path / "ckpt")["step"] == 2 and left == ["ckpt"]
     # a crash between the two renames leaves the previous checkpoint as ckpt.old, which is read
     (tmp_path / "ckpt").rename(tmp_path / "ckpt.old")
     assert policy.load_checkpoint(tmp_path)["step"] == 2
@@ -262,6 +264,7 @@ def test_resume_keeps_the_options_the_run_started_with_and_needs_a_checkpoint(tm
     (["--prior", "gauss"], "--prior must be one of wrapped, uni, hemi"),
     (["--task", "pusht", "--data", "missing.zarr"], "--data missing.zarr: no such file or folder"),
     (["--batch-size", "0"], "--batch-size must be at least 1"),
+    (["--log-every", "0"], "--log-every must be at least 1, got 0"),
 ])
 def test_a_bad_option_fails_before_any_file_is_written(tmp_path, options, message):
     with pytest.raises((ValueError, FileNotFoundError), match=message):
@@ -346,3 +349,69 @@ def test_a_short_run_warms_up_over_a_quarter_of_its_steps_and_a_long_one_over_th
     short, long = train.warmup_cosine(500, 240), train.warmup_cosine(500, 2100)
     assert short(59) == 1.0 and short(58) < 1.0 and short(239) < 0.01  # peak at step 60 of 240, then the decay
     assert long(499) == 1.0 and long(498) < 1.0 and long(2099) < 1e-4
+
+
+def curves_of(folder):
+    """The rows of a run's curves.csv without their seconds (the machine's)."""
+    return [{k: v for k, v in row.items() if k != "seconds"} for row in curves.read(folder / curves.FILE)]
+
+
+def test_the_curves_have_a_row_every_log_every_steps_with_the_loss_terms_the_bar_shows(tmp_path):
+    err = run("train.py", *LASA, "--method", "rmfp-x1", "--epochs", "1", "--max-steps", "7", "--log-every", "3",
+              "--out", str(tmp_path)).stderr
+    rows = curves.read(tmp_path / curves.FILE)
+    assert [r["step"] for r in rows] == [3, 6, 7]  # and the last step's
+    assert curves.columns_of(tmp_path / curves.FILE) == ["step", "seconds", "lr", "anchor", "semi"]
+    final = [segment for segment in re.split(r"[\r\n]", err) if "7/7 [" in segment][-1]  # the bar's last line
+    assert dict(re.findall(r"(\w+)=([-\d.]+)", final)) == {k: f"{rows[-1][k]:.4f}" for k in ("anchor", "semi")}
+    # the rate each step used: 3e-3 times the schedule's factor at the step before (LambdaLR counts from 0);
+    # an epoch of CShape is 1400 // 64 = 21 steps
+    factor = train.warmup_cosine(2, 21)
+    assert [r["lr"] for r in rows] == [3e-3 * factor(step - 1) for step in (3, 6, 7)]
+
+
+def test_a_killed_and_resumed_run_continues_its_curves_without_repeating_a_step(tmp_path):
+    args = [*LASA, "--method", "rmfp-x1", "--epochs", "1", "--max-steps", "10", "--checkpoint-every", "5",
+            "--log-every", "2"]
+    whole, broken = tmp_path / "whole", tmp_path / "broken"
+    run("train.py", *args, "--out", str(whole))
+    result = signalled_at(7, "SIGKILL", [*args, "--out", str(broken)])
+    assert result.returncode == -signal.SIGKILL, result.stderr
+    assert [r["step"] for r in curves_of(broken)] == [2, 4, 6]  # step 6's row is beyond the checkpoint of step 5
+    run("train.py", *args, "--out", str(broken), "--resume")
+    assert [r["step"] for r in curves_of(broken)] == [2, 4, 6, 8, 10]
+    assert curves_of(broken) == curves_of(whole)
+
+
+def test_the_curves_change_nothing_the_training_computes_and_need_no_tensorboard(tmp_path):
+    args = [*LASA, "--method", "rmfp-v", "--epochs", "1", "--max-steps", "6"]
+    every, fourth = tmp_path / "every", tmp_path / "fourth"
+    train.main([*args, "--log-every", "1", "--out", str(every)])  # with TensorBoard's events where it is installed
+    without = "import sys\nsys.modules['tensorboard'] = None\nimport cli, train\ncli.run(lambda: train.main(sys.argv[1:]))"
+    run("-c", without, *args, "--log-every", "4", "--out", str(fourth))
+    a, b = (policy.load_checkpoint(folder / "ckpt", training=True) for folder in (every, fourth))
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert all(torch.equal(a["ema"][k], b["ema"][k]) for k in a["ema"]) and torch.equal(a["rng"], b["rng"])
+    assert [r["step"] for r in curves_of(every)] == [1, 2, 3, 4, 5, 6]
+    assert curves_of(fourth) == [r for r in curves_of(every) if r["step"] in (4, 6)]
+    assert not (fourth / "tensorboard").exists()
+
+
+def test_tensorboard_gets_the_curves_and_a_resumed_run_hides_the_steps_it_trains_again(tmp_path):
+    pytest.importorskip("tensorboard", reason="tensorboard is not installed (pip install -e '.[tensorboard]'); "
+                        "the CSV without it: test_the_curves_change_nothing_the_training_computes_and_need_no_tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    args = [*LASA, "--method", "rmfp-x1", "--epochs", "1", "--max-steps", "8", "--checkpoint-every", "5",
+            "--log-every", "2"]
+    result = signalled_at(7, "SIGKILL", [*args, "--out", str(tmp_path)])  # its events of step 6 on disk
+    assert result.returncode == -signal.SIGKILL, result.stderr
+    run("train.py", *args, "--out", str(tmp_path), "--resume")
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    assert sorted(events.Tags()["scalars"]) == ["anchor", "lr", "semi"]
+    rows = curves.read(tmp_path / curves.FILE)
+    for tag in ("anchor", "lr", "semi"):
+        logged = [(e.step, e.value) for e in events.Scalars(tag)]
+        assert [step for step, _ in logged] == [2, 4, 6, 8]  # step 6 once: the killed run's is hidden
+        assert [value for _, value in logged] == pytest.approx([r[tag] for r in rows], rel=1e-6)  # float32
