@@ -27,7 +27,7 @@ compared.
     probe(configuration) -> {stage: {name: [numbers] | str}}
     compare(recorded, now) -> [the names "stage/name" that moved]
 
-Exports: Configuration, configuration_of, probe, compare, TOLERANCE, TRAINED.
+Exports: Configuration, configuration_of, configuration_of_run, probe, compare, TOLERANCE, TRAINED.
 """
 import contextlib
 import dataclasses
@@ -49,7 +49,8 @@ PROBE_STEPS = 3
 TRAINED = []
 """the Configurations that benchmarks.runs.train_and_eval trained or kept in this process, in order: what record()
 probes by default"""
-DROPPED = {"--seed": 1, "--out": 1, "--threads": 1, "--resume": 0, "--checkpoint-every": 1, "--max-steps": 1}
+DROPPED = {"--seed": 1, "--out": 1, "--threads": 1, "--resume": 0, "--checkpoint-every": 1, "--max-steps": 1,
+           "--log-every": 1}
 """train.py options that do not change what a run computes per step (the flag, then how many values follow)"""
 
 
@@ -74,8 +75,9 @@ class Configuration:
         return cls(task, None if method == "(task)" else method, tuple(options), tuple(int(n) for n in nfe.split()))
 
 
-TASK_DEFAULTS = {"--epochs": "epochs", "--prior": "prior", "--lambda-semi": "lambda_semi", "--data": "data",
-                 "--obs": "obs"}
+TASK_DEFAULTS = {"--epochs": lambda task: task.epochs, "--prior": lambda task: task.prior,
+                 "--lambda-semi": lambda task: task.lambda_semi, "--data": lambda task: task.data,
+                 "--obs": lambda task: task.obs_kinds[0]}
 """train.py's options whose default is the task's (envs.Task's fields)"""
 
 
@@ -97,11 +99,34 @@ def configuration_of(train_options, nfe=(1,)):
     defaults, kept = envs.load(task), []
     while options:
         word = options.pop(0)
-        if word in TASK_DEFAULTS and options and _same(options[0], getattr(defaults, TASK_DEFAULTS[word])):
+        if word in TASK_DEFAULTS and options and _same(options[0], TASK_DEFAULTS[word](defaults)):
             options.pop(0)
         else:
             kept.append(word)
     return Configuration(task, method, tuple(kept), tuple(sorted(set(int(n) for n in nfe))))
+
+
+def configuration_of_run(config, nfe=(1,)):
+    """The Configuration of a trained run from its checkpoint's config (train.py's Args as a dict): every option
+    that differs from train.py's default, as a command line would give it."""
+    import train
+
+    flat = lambda d: {**{k: v for k, v in d.items() if k != "net"}, **d.get("net", {})}  # noqa: E731
+    resolved = train.resolve(train.Args(task=config["task"], method=config["method"]))[0]
+    defaults, options = flat(dataclasses.asdict(resolved)), []
+    for name, value in flat(config).items():
+        same = name in defaults and (list(value) == list(defaults[name]) if isinstance(value, (list, tuple))
+                                     else value == defaults[name])
+        if name in ("task", "method") or name not in defaults or same or value is None:
+            continue
+        flag = "--" + name.replace("_", "-")
+        if isinstance(value, bool):
+            options.append(flag if value else "--no-" + name.replace("_", "-"))
+        elif isinstance(value, (list, tuple)):
+            options += [flag, *map(str, value)]
+        else:
+            options += [flag, str(value)]
+    return configuration_of(["--task", config["task"], "--method", config["method"], *options], nfe)
 
 
 def _same(given, default):
