@@ -12,7 +12,7 @@ docs/methods.md ("Beyond the paper") gives each one's measured effect.
 `progress` is the share of the run's steps done (0 at the first step, 1 after the last), so that a schedule
 over training is the same at any budget.
 
-Exports: Recipe, RECIPES, is_paper, draw, weights, legs_target, recipe_loss, step_cost, VelocitySkip.
+Exports: Recipe, RECIPES, is_paper, draw, weights, state, legs_target, recipe_loss, step_cost, jump_gap, VelocitySkip.
 """
 import dataclasses
 import math
@@ -100,6 +100,15 @@ def weights(recipe, method, progress):
     return method.lambda_anchor, lambda_semi
 
 
+def state(recipe, method, progress):
+    """What the recipe moves at this point of the run, for the training curves: the weight of L_semi and the cap
+    on the semigroup interval's length ({} for the paper's recipe, which moves nothing)."""
+    if is_paper(recipe):
+        return {}
+    cap = 0.1 + 0.9 * progress / recipe.curriculum if recipe.curriculum and progress < recipe.curriculum else 1.0
+    return {"lambda_semi": weights(recipe, method, progress)[1], "interval_cap": cap}
+
+
 @torch.no_grad()
 def legs_target(net, manifold, head, a_s, s, r, t, cond, legs):
     """u_hat = Log_{a_s}(sg[a~_t]) / (t - s), a~_t from `legs` frozen jumps: legs / 2 equal ones on s -> r, as many
@@ -160,6 +169,14 @@ def step_cost(recipe, progress=0.5):
     if recipe.warm_start and progress < recipe.warm_start:
         return 3 / 8
     return (recipe.legs + 6) / 8
+
+
+@torch.no_grad()
+def jump_gap(method, net, a0, cond, jumps=(2, 4, 8, 16)):
+    """{K: (B, Tp) distance on A between the one-jump chunk and the K-jump chunk from the same a0}: how much of the
+    flow map is still to learn where the field (many short jumps) has it (benchmarks/consistency.py)."""
+    one = method.sample(net, a0, cond, 1)
+    return {k: method.manifold.factor.dist(one, method.sample(net, a0, cond, k)) for k in jumps}
 
 
 class VelocitySkip(torch.nn.Module):

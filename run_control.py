@@ -96,15 +96,17 @@ class TrainingLoop:
     """What happens around each training step: the progress bar (rank 0's), a row of the training curves (rank 0's)
     when `curves` (curves.Curves, or None) has one due, a stop request agreed by every process, the checkpoint every
     `checkpoint_every` steps, at FIRST_CHECKPOINT, at the last step and at a stop. `learning_rate()` gives the rate
-    the next step will use (the optimiser's), for the curves. `on_step(step)`, if given, is called after each step
+    the next step will use (the optimiser's), for the curves, and `diagnostics(step)` more of a row's columns
+    ({name: float}: what a recipe moves, the flow map's jump gap), not shown on the bar. `on_step(step)`, if given, is called after each step
     before the stop request is read: a test's hook (it may send the process a signal at a known step)."""
 
     def __init__(self, first, last, save, checkpoint_every, desc, rank=0, world=1, device="cpu", on_step=None,
-                 curves=None, learning_rate=None):
+                 curves=None, learning_rate=None, diagnostics=None):
         self.first, self.last, self.save, self.every = first, last, save, checkpoint_every
         self.rank, self.world, self.device, self.on_step = rank, world, device, on_step
         self.desc, self.stopped, self.step = desc, None, first
         self.curves, self.learning_rate = curves if rank == 0 else None, learning_rate
+        self.diagnostics = diagnostics
 
     def __enter__(self):
         self.request = StopRequest().__enter__()
@@ -122,7 +124,7 @@ class TrainingLoop:
         self.bar.set_postfix({k: f"{v.item():.4f}" for k, v in parts.items()}, refresh=False)
         lr, self.lr = self.lr, self.learning_rate() if self.learning_rate else None  # this step's, the next one's
         if self.curves is not None and self.curves.due(step, self.last):  # before the checkpoint: its rows are kept
-            self.curves.log(step, lr, parts)
+            self.curves.log(step, lr, {**parts, **(self.diagnostics(step) if self.diagnostics else {})})
         if step < self.last:
             self.bar.update()
         else:  # close() draws the last line: once, not twice

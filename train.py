@@ -31,6 +31,7 @@ from priors import SPHERE_PRIORS, make_prior, sphere_means
 from checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from curves import Curves
 from policy import METHODS, Normalizer, as_observation, build_net, make_method, select
+from rmfp import RMFP
 from rdp import SPACINGS
 
 
@@ -318,9 +319,22 @@ def main(argv=None, on_step=None):
 
     # the loop: one step of Algorithm 1 per batch, then the EMA of the weights
     last = total_steps if args.max_steps is None else min(total_steps, args.max_steps)
+    # the training curves' diagnostics (never the bar): the recipe's state, and every 10 rows the flow map's jump gap
+    # on a fixed batch, the EMA's one jump against its 16 jumps (benchmarks/consistency.py), its own random stream
+    fixed = torch.linspace(0, n_windows - 1, min(64, n_windows)).long()
+    gap_a0 = method.initial_point(prior, (len(fixed), horizon), torch.Generator().manual_seed(args.seed)).to(device)
+
+    def diagnostics(step):
+        extra = recipes.state(recipe, method, step / total_steps)
+        if isinstance(method, RMFP) and (step % (10 * args.log_every) == 0 or step == last):
+            with torch.no_grad():
+                cond = ema.encode(select(obs, fixed.to(device)))
+                extra["jump_gap16"] = recipes.jump_gap(method, ema, gap_a0, cond, (16,))[16].mean().item()
+        return extra
+
     loop = run_control.TrainingLoop(step, last, save, args.checkpoint_every, f"{args.method} {task.run_name(options)}",
                                     rank, world, device, on_step, curves=Curves(folder, args.log_every),
-                                    learning_rate=lambda: optimizer.param_groups[0]["lr"])
+                                    learning_rate=lambda: optimizer.param_groups[0]["lr"], diagnostics=diagnostics)
     mine = slice(rank, None, world)  # this process's share of a global batch, as torch's DistributedSampler splits
     net.train()
     with loop:

@@ -13,7 +13,7 @@ K, the mean and the median over points) and the figure: distance against K, one 
 
     jump_gap(method, net, a0, cond, jumps) -> {K: the per-point distance (B, Tp) of the one-jump chunk to the K-jump one}
 
-is what a training curve can log on a fixed batch (train.py --log-every).
+(recipes.jump_gap) is what train.py's curves log on a fixed batch.
 
 Exports: jump_gap, distances, Args, main.
 """
@@ -28,6 +28,7 @@ import torch
 
 import cli
 import envs
+from recipes import jump_gap  # noqa: F401 (exported: the gap of a fixed batch, which train.py logs)
 from checkpoint import load_checkpoint
 from manifolds import manifold_from_repr
 from policy import PAPER_NAMES, as_observation, policy_from_checkpoint, select
@@ -43,13 +44,6 @@ def chunks_by_jumps(method, net, a0, cond, jumps):
 def _point_distance(manifold, x, y):
     """Per chunk point (B, Tp): the distance on A of the action manifold A^Tp (manifold.factor)."""
     return manifold.factor.dist(x, y)
-
-
-@torch.no_grad()
-def jump_gap(method, net, a0, cond, jumps=(2, 4, 8, 16)):
-    """{K: (B, Tp) distance on A between the one-jump chunk and the K-jump chunk from the same a0}."""
-    chunks = chunks_by_jumps(method, net, a0, cond, (1, *jumps))
-    return {k: _point_distance(method.manifold, chunks[1], chunks[k]) for k in jumps}
 
 
 def distances(policy, obs, demonstrated, jumps, seed=0):

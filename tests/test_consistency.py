@@ -59,3 +59,16 @@ def test_the_script_records_each_run_and_k(tmp_path):
     data = json.loads((tmp_path / "results" / "consistency.json").read_text())
     assert list(data["probes"]) == ["lasa rmfp-x1 --down-dims 8 16 --n-groups 4 --time-embed-dim 8 | nfe 1 2 16"]
     assert (tmp_path / "results" / "consistency.png").exists()
+
+
+def test_the_training_curves_log_the_jump_gap_of_rmf_and_a_recipes_state(tmp_path):
+    import curves
+    tiny = ["--task", "lasa", "--down-dims", "8", "16", "--time-embed-dim", "8", "--n-groups", "4", "--max-steps", "6",
+            "--threads", "1", "--log-every", "2", "--warmup-steps", "2"]
+    train.main([*tiny, "--method", "rmfp-x1", "--recipe", "semi-ramp", "--out", str(tmp_path / "rmf")])
+    train.main([*tiny, "--method", "rfmp", "--out", str(tmp_path / "rfm")])
+    rmf, rfm = curves.read(tmp_path / "rmf" / "curves.csv"), curves.read(tmp_path / "rfm" / "curves.csv")
+    assert [r["step"] for r in rmf] == [2, 4, 6] and rmf[-1]["jump_gap16"] > 0 and rmf[0]["jump_gap16"] is None
+    total = 100 * (7 * 200 // 64)  # LASA's default epochs over the 1400 windows, batch 64
+    assert [r["lambda_semi"] for r in rmf] == pytest.approx([5.0 * s / total / 0.3 for s in (2, 4, 6)])
+    assert "jump_gap16" not in rfm[-1] and "lambda_semi" not in rfm[-1]
