@@ -134,7 +134,7 @@ def build_net(spec):
     encoder = VisionEncoder(obs_dim, obs_horizon, cameras) if cameras else StateEncoder(obs_dim, obs_horizon)
     net = PolicyNet(spec.pop("action_dim"), encoder, spec.pop("n_times"), **spec)
     if skip is not None:  # train.py --velocity-skip
-        return recipes.VelocitySkip(net, manifold_from_repr(skip["manifold"]), skip["center"])
+        return recipes.VelocitySkip(net, manifold_from_repr(skip["manifold"]), skip["center"], skip.get("spread"))
     return net
 
 

@@ -179,16 +179,24 @@ def jump_gap(method, net, a0, cond, jumps=(2, 4, 8, 16)):
     return {k: method.manifold.factor.dist(one, method.sample(net, a0, cond, k)) for k in jumps}
 
 
+SKIP_LAWS = ("point", "gaussian")
+"""VelocitySkip's weights over time"""
+
+
 class VelocitySkip(torch.nn.Module):
     """The velocity head with a skip to the data's centre, after EDM's c_skip (Karras et al. 2022, "Elucidating
-    the Design Space of Diffusion-Based Generative Models", Sec. 5): h = F(a, s, t | o) + Log_a(c) / max(1 - s,
-    0.1), with c the Frechet mean of the demonstrated actions. Log_a(c) / (1 - s) is the exact average velocity
-    when the data is the point c, so the network learns what the data adds to it, and a one-jump chunk from a_0
-    no longer has to cancel a_0 point by point. A network wrapper: u_theta (rmfp.py) projects h as ever."""
+    the Design Space of Diffusion-Based Generative Models", Sec. 5): h = F(a, s, t | o) + c_skip(s) Log_a(c), with
+    c the Frechet mean of the demonstrated actions, so that the network learns what the data adds to the skip and a
+    one-jump chunk from a_0 no longer has to cancel a_0 point by point. A network wrapper: u_theta (rmfp.py)
+    projects h as ever. Two laws of c_skip:
+        point      1 / max(1 - s, 0.1): Log_a(c) / (1 - s) is the exact average velocity when the data is the point c
+        gaussian   ((1 - s) p - s d) / ((1 - s)^2 p + s^2 d), `spread` = (p, d): in flat space the exact velocity
+                   E[a_1 - a_0 | a_s] when the prior and the data are Gaussians about c of variances p and d; 1 at
+                   s = 0 as the point law, -1 at s = 1, where the point law's large skip is the network's to cancel"""
 
-    def __init__(self, net, manifold, center):
+    def __init__(self, net, manifold, center, spread=None):
         super().__init__()
-        self.net, self.manifold = net, manifold
+        self.net, self.manifold, self.spread = net, manifold, spread
         self.register_buffer("center", torch.as_tensor(center, dtype=torch.float32))  # (D,) a point of A
 
     def encode(self, obs):
@@ -198,4 +206,8 @@ class VelocitySkip(torch.nn.Module):
         h = self.net(a, times, cond)  # (B, Tp, D)
         s = times[0]
         c = self.center.to(a.dtype).expand_as(a)
-        return h + self.manifold.log(a, c) / as_time((1 - s).clamp_min(0.1), a)
+        if self.spread is None:
+            return h + self.manifold.log(a, c) / as_time((1 - s).clamp_min(0.1), a)
+        p, d = self.spread
+        c_skip = ((1 - s) * p - s * d) / ((1 - s) ** 2 * p + s ** 2 * d)
+        return h + self.manifold.log(a, c) * as_time(c_skip, a)

@@ -96,6 +96,10 @@ class Args:
     says what each changes and measured); --preset paper always trains the paper's"""
     velocity_skip: bool = False
     """rmfp-v: the velocity head with a skip to the data's Frechet mean, after EDM's c_skip (recipes.VelocitySkip)"""
+    velocity_skip_law: str = "point"
+    """--velocity-skip's weight over time: point (exact for data at the mean: 1 / max(1 - s, 0.1)) or gaussian
+    (exact for a prior and data spread about it as Gaussians: ((1 - s) p - s d) / ((1 - s)^2 p + s^2 d), p and d
+    the prior's and the actions' mean squared distances to it)"""
     ddim_spacing: str = "leading"
     """rdp-eps, rdp-x, dp: the DDIM grid, leading or trailing (docs/methods.md); eval.py can change it"""
     seed: int = 0
@@ -140,6 +144,8 @@ def resolve(args):
         raise ValueError(f"--recipe {args.recipe} trains RMFP (rmfp-v, rmfp-x1), not --method {args.method}")
     if args.velocity_skip and args.method != "rmfp-v":
         raise ValueError(f"--velocity-skip is an option of the velocity head (rmfp-v), not of --method {args.method}")
+    if args.velocity_skip_law not in recipes.SKIP_LAWS:
+        raise ValueError(f"--velocity-skip-law must be one of {', '.join(recipes.SKIP_LAWS)}, got {args.velocity_skip_law!r}")
     if args.preset == "paper" and (args.recipe != "paper" or args.velocity_skip):
         raise ValueError("--preset paper trains the paper's recipe: leave out --recipe and --velocity-skip")
     if args.ddim_spacing not in SPACINGS:
@@ -282,7 +288,11 @@ def main(argv=None, on_step=None):
     net_spec = {"action_dim": action_dim, "obs_dim": state_obs.shape[-1], "obs_horizon": state_obs.shape[1],
                 "n_times": method.n_times, **dataclasses.asdict(args.net)}
     if args.velocity_skip:  # recipes.VelocitySkip's centre: the Frechet mean of the demonstrated actions on A
-        net_spec["velocity_skip"] = {"center": frechet_mean(A, chunks[:, 0].cpu()).tolist(), "manifold": repr(M)}
+        center = frechet_mean(A, chunks[:, 0].cpu())
+        net_spec["velocity_skip"] = {"center": center.tolist(), "manifold": repr(M)}
+        if args.velocity_skip_law == "gaussian":  # the prior's draws on their own stream: the run's is untouched
+            spread = [prior.sample((4096,), torch.Generator().manual_seed(0)), chunks[:, 0].cpu()]
+            net_spec["velocity_skip"]["spread"] = [A.dist(center.expand_as(x), x).pow(2).mean().item() for x in spread]
     if isinstance(obs, dict):  # camera frames (N, To, H, W, 3) -> one ResNet-18 per camera
         net_spec["cameras"] = {k: list(v.shape[2:4]) for k, v in obs.items() if k != "state"}
     recipe = recipes.RECIPES[args.recipe]

@@ -39,7 +39,8 @@ class Args:
     heads: tuple[str, ...] = ("rmfp-v", "rmfp-x1")
     """RMF heads"""
     arms: tuple[str, ...] = ("paper", "ema-target", "legs4", "adaptive", "skip")
-    """recipes (recipes.RECIPES), skip, or several joined by + (skip applies to rmfp-v only)"""
+    """recipes (recipes.RECIPES), skip or skip-gaussian (--velocity-skip and its law), or several joined by + (the
+    skips apply to rmfp-v only)"""
     jobs: int = 0
     """parallel runs (0: one per CPU core)"""
     results: str = run_files.DEFAULT_RESULTS
@@ -50,10 +51,10 @@ def arm_options(arm, head):
     """(train.py options, step cost) of an arm on a head; None where the arm does not apply to the head."""
     parts, options, recipe = arm.split("+"), [], recipes.RECIPES["paper"]
     for part in parts:
-        if part == "skip":
+        if part in ("skip", "skip-gaussian"):
             if head != "rmfp-v":
                 return None
-            options.append("--velocity-skip")
+            options += ["--velocity-skip", *(["--velocity-skip-law", "gaussian"] if part == "skip-gaussian" else [])]
         elif part in recipes.RECIPES:
             recipe = _merged(recipe, recipes.RECIPES[part])
         else:

@@ -179,3 +179,22 @@ def test_velocity_skip_is_exact_for_data_at_its_centre():
     assert torch.allclose(jump, c.expand_as(jump), atol=1e-5)
     half = rmfp.flow_map(M, a0, rmfp.u_theta(net, M, "v", a0, s, torch.full((8,), 0.6), None), s, torch.full((8,), 0.6))
     assert torch.allclose(M.dist(a0, half), M.dist(a0, c.expand_as(a0)) / 2, atol=1e-5)  # half of what is left
+
+
+def test_the_gaussian_skip_is_the_flat_exact_velocity_for_gaussian_data():
+    """On R^1 with a0 ~ N(c, p) and a1 ~ N(c, d), E[a1 - a0 | a_s = x] = c_skip(s) (c - x) exactly (jointly Gaussian,
+    zero mean): checked by regression on samples, then the module's output against it."""
+    torch.manual_seed(0)
+    n, c, p, d, s = 400000, 0.7, 1.5, 0.09, 0.6
+    a0, a1 = c + p ** 0.5 * torch.randn(n), c + d ** 0.5 * torch.randn(n)
+    x, v = (1 - s) * a0 + s * a1, a1 - a0
+    slope = (v * (x - c)).mean() / ((x - c) ** 2).mean()
+    c_skip = ((1 - s) * p - s * d) / ((1 - s) ** 2 * p + s ** 2 * d)
+    assert abs(-slope.item() - c_skip) < 0.02 * abs(c_skip)
+    M = Power(Euclidean(1), 1)
+    net = recipes.VelocitySkip(type("Zero", (torch.nn.Module,), {"forward": lambda self, a, t, o: 0 * a})(), M,
+                               torch.tensor([c]), (p, d))
+    point = torch.tensor([[[0.2]]])
+    h = net(point, (torch.tensor([s]), torch.tensor([1.0])), None)
+    assert torch.allclose(h, torch.tensor([[[c_skip * (c - 0.2)]]]))
+    assert torch.allclose(net(point, (torch.tensor([1.0]), torch.tensor([1.0])), None), -torch.tensor([[[c - 0.2]]]))
