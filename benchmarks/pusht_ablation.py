@@ -18,16 +18,11 @@ coverage at each NFE on 500 episodes with its standard error, and writes ablatio
 file pusht_ablation.json to --results (benchmarks/results.py). The pole weight's eps and the endpoint head's
 projection onto the manifold are not train.py options, so no arm changes them.
 """
-import concurrent.futures
 import dataclasses
 import json
-import os
-import sys
-import time
 
 import cli
 from benchmarks import results, runs as run_files
-from benchmarks.pusht_budget import run_folder
 from benchmarks.pusht_table import HUMAN_DATA, NFES, PAPER, ROOT, standard_error
 from benchmarks.runs import evaluate_again, train_and_eval
 from envs import pusht
@@ -84,11 +79,12 @@ def run_options(args, arm, seed, extra=()):
     longer = arm.endswith("-longer")
     epochs = round(LONGER * epochs) if longer else epochs
     if longer or not options:  # a run of Table II at its budget, else of the budget curve at its own
-        folder = run_folder(ROOT / args.table, ROOT / args.budget, method, epochs, seed, without_table=not longer)
+        folder = run_files.shared_folder(ROOT / args.budget, method, epochs, seed, table=ROOT / args.table,
+                                         without_table=not longer)
     else:
         folder = ROOT / args.out / f"{arm}-seed{seed}"
     train = ["--task", "pusht", "--method", method, "--data", args.data, "--seed", seed, *extra, *options]
-    return folder, train, ["--nfe", *NFES, "--episodes", args.episodes], epochs
+    return folder, train, run_files.eval_options(NFES, args.episodes), epochs
 
 
 def run_arm(args, arm, seed, extra):
@@ -101,23 +97,15 @@ def run_arm(args, arm, seed, extra):
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    split = argv.index("--") if "--" in argv else len(argv)
-    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
+    argv, args, extra = run_files.parse(Args, argv, __doc__)
     unknown = [a for a in args.arms if a not in ARMS]
     if unknown:
         raise SystemExit(f"--arms: unknown {', '.join(unknown)}; one of {', '.join(ARMS)}")
     args.data = args.data or (HUMAN_DATA if (ROOT / HUMAN_DATA).exists() else pusht.DEFAULT_DATA)
     jobs = [(arm, seed) for seed in args.seeds for arm in args.arms]
-    done = {}
     with results.LoadSampler() as load:
-        start = time.time()
-        with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-            futures = {pool.submit(run_arm, args, *job, extra): job for job in jobs}
-            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                done[futures[future]] = future.result()
-                print(f"[{i}/{len(jobs)}] {futures[future][0]} seed {futures[future][1]} done "
-                      f"({time.time() - start:.0f} s)", flush=True)
+        done = run_files.run_jobs(run_arm, {job: (args, *job, extra) for job in jobs}, args.jobs,
+                                  name=lambda job: f"{job[0]} seed {job[1]}")
     n = args.episodes_extra
     rows, lines = [], [f"RMF on spherical Push-T, coverage (%) on {n} episodes ± the standard error across "
                        f"episodes ({args.episodes} episodes in brackets), trained on {args.data}"]
@@ -144,16 +132,12 @@ def main(argv=None):
              for arm in args.arms for i, nfe in enumerate(NFES)]
     scored = [scores for scores, _, _ in done.values()]
     example = run_files.example_commands(*run_options(args, args.arms[0], args.seeds[0], extra))
-    path = results.record(
-        "pusht_ablation", rows=rows, paper=paper, episodes=n,
+    path = run_files.record(
+        "pusht_ablation", "pusht_ablation", argv, example, load, args.results, rows=rows, paper=paper, episodes=n,
         metrics=[results.Metric("coverage_extra", f"coverage % ({n} ep.)", ".1f"),
                  results.Metric("coverage_extra_se", "s.e.", ".1f"),
-                 results.Metric("coverage", f"coverage % ({args.episodes} ep.)", ".1f")],
-        commands=[run_files.command_line("pusht_ablation", argv), *example], seeds=args.seeds,
-        budget=run_files.budget_of(scored, data=args.data),
-        code=["envs/pusht.py", "benchmarks/runs.py", "benchmarks/pusht_table.py", "benchmarks/pusht_budget.py",
-              "benchmarks/pusht_ablation.py"],
-        timing=load.summary(), results=run_files.results_folder(args.results),
+                 results.Metric("coverage", f"coverage % ({args.episodes} ep.)", ".1f")], seeds=args.seeds,
+        budget=run_files.budget_of(scored, data=args.data), code=["envs/pusht.py", "benchmarks/pusht_table.py"],
         notes=[f"{arm}: {ARMS[arm][0]}, {ARMS[arm][2]}" for arm in args.arms]
               + ["The paper's values in brackets are its Table II entries of the arm's method (its runs use the "
                  "defaults of its Sec. III-C); s.e.: the standard error across the {episodes} episodes."])

@@ -14,12 +14,9 @@ curve's last point is Table II's entry. Writes budget.json and budget.png to the
 file pusht_budget.json to --results (benchmarks/results.py; the figure to docs/figures/pusht_budget.png, or beside
 the result file when --results is another folder); options after -- go to train.py.
 """
-import concurrent.futures
 import dataclasses
-import json
 import os
 import statistics
-import sys
 import time
 
 import cli
@@ -52,39 +49,11 @@ class Args:
     """folder of the result file pusht_budget.json (benchmarks/results.py)"""
 
 
-def run_folder(table, budget, method, epochs, seed, without_table=False):
-    """The folder of a run of `method` at `epochs` and `seed`: Table II's (table/<method>-seed<seed>) when table's
-    table.json is at that budget, else the budget curve's (budget/<method>-e<epochs>-seed<seed>); without_table:
-    whether it is Table II's while table has no table.json yet."""
-    table_file = table / "table.json"
-    at_table = json.loads(table_file.read_text())["epochs"] == epochs if table_file.exists() else without_table
-    return table / f"{method}-seed{seed}" if at_table else budget / f"{method}-e{epochs}-seed{seed}"
-
-
 def draw(results, path, episodes=50):
     """Coverage at NFE 1 and at NFE 10 against training steps, one line per method, the paper's entry dashed."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
-    for ax, nfe in zip(axes, (1, 10)):
-        for i, (method, runs) in enumerate(results.items()):
-            color = f"C{i}"
-            steps = [r["steps"] for r in runs]
-            ax.plot(steps, [r["coverage"][NFES.index(nfe)] for r in runs], "o-", color=color,
-                    label=PAPER_NAMES.get(method, method))
-            if method in PAPER:
-                ax.axhline(PAPER[method][NFES.index(nfe)], color=color, ls="--", lw=1,
-                           label=f"{PAPER_NAMES.get(method, method)}, paper")
-        ax.set_title(f"NFE {nfe}")
-        ax.set_xlabel("training steps (batch 64)")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("coverage score (%)")
-    axes[1].legend(fontsize=8, loc="lower right")
-    fig.suptitle(f"Spherical Push-T, {episodes} episodes per point; dashed: the paper's Table II", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    run_files.draw_budget(path, {PAPER_NAMES.get(m, m): runs for m, runs in results.items()}, "coverage",
+                          {PAPER_NAMES.get(m, m): PAPER[m] for m in results if m in PAPER}, "coverage score (%)",
+                          f"Spherical Push-T, {episodes} episodes per point; dashed: the paper's Table II")
 
 
 def record(args, argv, data, results, per_seed_of, scores, example, load, figure):
@@ -102,47 +71,34 @@ def record(args, argv, data, results, per_seed_of, scores, example, load, figure
                                                     coverage=[c[i] for c in per_seed_of[method, r["epochs"]]]),
                              "steps": r["steps"], "epochs": r["epochs"]})
     full = {PAPER_NAMES.get(m, m): PAPER[m] for m in args.methods if m in PAPER}
-    notes = [f"The paper's Table II at its full budget, NFE {', '.join(map(str, NFES))}: "
-             + "; ".join(f"{name} " + ", ".join(f"{{paper_full_budget[{name}][{i}]}}" for i in range(len(NFES)))
-                         for name in full) + "."] if full else []
-    budget = (run_files.budget_of(scores, data=data, per="") + "; one run per budget with its own warm-up and "
-              "cosine decay (a run shorter than four warm-ups warms up over a quarter of its steps)")
-    return result_files.record(
-        "pusht_budget", rows=rows, episodes=args.episodes,
-        metrics=[result_files.Metric("coverage", "coverage %", ".1f")],
-        commands=[run_files.command_line("pusht_budget", argv), *example], seeds=args.seeds, budget=budget,
+    notes = run_files.full_budget_note("Table II", NFES, full)
+    budget = run_files.budget_of(scores, data=data, per="") + run_files.OWN_SCHEDULE
+    return run_files.record(
+        "pusht_budget", "pusht_budget", argv, example, load, args.results, rows=rows, episodes=args.episodes,
+        metrics=[result_files.Metric("coverage", "coverage %", ".1f")], seeds=args.seeds, budget=budget,
         code=["envs/pusht.py", *([] if data.endswith(".zarr") else ["envs/experts/pusht.py"]),  # the expert's data
-              "benchmarks/runs.py", "benchmarks/pusht_table.py", "benchmarks/pusht_budget.py"],
-        timing=load.summary(), figure=figure, notes=notes, extra={"paper_full_budget": full},
-        results=run_files.results_folder(args.results))
+              "benchmarks/pusht_table.py"], figure=figure, notes=notes, extra={"paper_full_budget": full})
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    split = argv.index("--") if "--" in argv else len(argv)
-    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
+    argv, args, extra = run_files.parse(Args, argv, __doc__)
     data = args.data or (HUMAN_DATA if (ROOT / HUMAN_DATA).exists() else pusht.DEFAULT_DATA)
     out = ROOT / args.out
     jobs = {}
     for method in args.methods:
         for epochs in args.epochs:
             for seed in args.seeds:
-                folder = run_folder(ROOT / args.table, out, method, epochs, seed)
+                folder = run_files.shared_folder(out, method, epochs, seed, table=ROOT / args.table)
                 jobs[(method, epochs, seed)] = (folder, ["--task", "pusht", "--method", method, "--data", data,
                                                          "--seed", seed, *extra],
-                                                ["--nfe", *NFES, "--episodes", args.episodes], epochs)
+                                                run_files.eval_options(NFES, args.episodes), epochs)
     order = sorted(jobs, key=lambda job: -job[1])  # the longest runs first
     several = len(args.seeds) > 1
     with result_files.LoadSampler() as load:
         start = time.time()
-        done = {}
-        with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-            futures = {pool.submit(train_and_eval, *jobs[job]): job for job in order}
-            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                method, epochs, seed = job = futures[future]
-                done[job] = future.result()
-                print(f"[{i}/{len(order)}] {method} at {epochs} epochs" + (f", seed {seed}," if several else "")
-                      + f" done ({time.time() - start:.0f} s)", flush=True)
+        done = run_files.run_jobs(train_and_eval, {job: jobs[job] for job in order}, args.jobs, start=start,
+                                  name=lambda job: f"{job[0]} at {job[1]} epochs"
+                                  + (f", seed {job[2]}," if several else ""))
         results, per_seed_of = {}, {}
         for m in args.methods:
             results[m] = []
@@ -153,9 +109,9 @@ def main(argv=None):
                 results[m].append({"epochs": e, "steps": first[0]["step"], "train_s": first[1].get("train_s"),
                                    "coverage": [statistics.fmean(c) for c in zip(*per_seed)],
                                    **({"coverage_seeds": per_seed} if several else {})})
-        seeds = f"seed {args.seeds[0]}" if not several else f"the mean over seeds {', '.join(map(str, args.seeds))}"
-        lines = [f"Spherical Push-T against the training budget, trained on {data}, {seeds}, coverage (%) over "
-                 f"{args.episodes} episodes ({time.time() - start:.0f} s; load average {os.getloadavg()[0]:.1f})",
+        lines = [f"Spherical Push-T against the training budget, trained on {data}, "
+                 f"{run_files.seeds_text(args.seeds)}, coverage (%) over {args.episodes} episodes "
+                 f"({time.time() - start:.0f} s; load average {os.getloadavg()[0]:.1f})",
                  "Method    epochs  steps  train s " + "".join(f"| NFE {n:<3}" for n in NFES)]
         for method, runs in results.items():
             for r in runs:
@@ -166,13 +122,10 @@ def main(argv=None):
                 lines.append(f"{'  paper':<10}{'':>6} {'':>6} {'':>8} "
                              + "".join(f"| {c:<7.1f}" for c in PAPER[method]))
         print("\n".join(lines))
-        out.mkdir(parents=True, exist_ok=True)
-        draw(results, out / "budget.png", args.episodes)
-        seed_keys = {"seed": args.seeds[0]} if not several else {"seeds": list(args.seeds)}
-        (out / "budget.json").write_text(json.dumps({"data": data, **seed_keys, "episodes": args.episodes,
-                                                    "nfe": NFES, "results": results, "paper": PAPER}, indent=2))
-        print(f"written: {out / 'budget.json'}, {out / 'budget.png'}")
-        figure = run_files.publish_figure(out / "budget.png", "pusht_budget", args.results)
+        summary = {"data": data, **run_files.seed_keys(args.seeds), "episodes": args.episodes, "nfe": NFES,
+                   "results": results, "paper": PAPER}
+        figure = run_files.write_summary(out / "budget.json", summary, out / "budget.png",
+                                         lambda path: draw(results, path, args.episodes), "pusht_budget", args.results)
     example = run_files.example_commands(*jobs[order[0]])
     path = record(args, argv, data, results, per_seed_of, [done[job][0] for job in order], example, load, figure)
     print(f"written: {path}")

@@ -16,14 +16,11 @@ torch thread each. Writes table.json to the output folder and the result file ta
 (benchmarks/results.py). --quick trains each run for a fifth of the default budget; extra options after -- go to
 train.py.
 """
-import concurrent.futures
 import dataclasses
 import json
 import math
-import os
 import pathlib
 import statistics
-import sys
 import time
 
 import numpy as np
@@ -126,11 +123,6 @@ def summarise(runs, methods, seeds):
     return table, per_seed, errors
 
 
-def seed_keys(seeds, key, per_seed):
-    """table.json's seeds: "seed" as before for one; "seeds" and the table of each seed for several."""
-    return {"seed": seeds[0]} if len(seeds) == 1 else {"seeds": list(seeds), f"{key}_seeds": per_seed}
-
-
 def record(args, argv, epochs, runs, summaries, ceiling, example, load):
     """results/table2_pusht.json: a row per method and NFE, the coverage (mean over seeds) with the standard error
     across episodes, and the second evaluation's where there is one."""
@@ -163,19 +155,15 @@ def record(args, argv, epochs, runs, summaries, ceiling, example, load):
                         if len(args.seeds) > 1 else "."))
     if args.one_seed and len(args.seeds) > 1:
         notes.append(f"{', '.join(PAPER_NAMES.get(m, m) for m in args.one_seed)}: seed {args.seeds[0]} only.")
-    return results.record(
-        "table2_pusht", rows=rows, paper=paper, metrics=metrics, episodes=args.episodes,
-        commands=[run_files.command_line("pusht_table", argv), *example], seeds=args.seeds, budget=budget,
-        code=["envs/pusht.py", "envs/experts/pusht.py", "benchmarks/runs.py", "benchmarks/pusht_table.py"],
-        timing=load.summary(), notes=notes, results=run_files.results_folder(args.results),
-        extra={"expert": ceiling, "episodes_extra": args.episodes_extra or None, "epochs": epochs,
+    return run_files.record(
+        "table2_pusht", "pusht_table", argv, example, load, args.results, rows=rows, paper=paper, metrics=metrics,
+        episodes=args.episodes, seeds=args.seeds, budget=budget, code=["envs/pusht.py", "envs/experts/pusht.py"],
+        notes=notes, extra={"expert": ceiling, "episodes_extra": args.episodes_extra or None, "epochs": epochs,
                "human_demonstrations": human, "one_seed": list(args.one_seed) or None})
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    split = argv.index("--") if "--" in argv else len(argv)
-    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
+    argv, args, extra = run_files.parse(Args, argv, __doc__)
     epochs = args.epochs or (max(1, pusht.EPOCHS // 5) if args.quick else pusht.EPOCHS)
     args.data = args.data or (HUMAN_DATA if (ROOT / HUMAN_DATA).exists() else pusht.DEFAULT_DATA)
     data = ROOT / args.data
@@ -184,7 +172,7 @@ def main(argv=None):
 
     def options(m, seed):
         train = ["--task", "pusht", "--method", m, "--data", args.data, "--seed", seed, *extra]
-        return out / f"{m}-seed{seed}", train, ["--nfe", *NFES, "--episodes", args.episodes], epochs
+        return out / f"{m}-seed{seed}", train, run_files.eval_options(NFES, args.episodes), epochs
 
     def label(m, seed):
         return m if seed == args.seeds[0] else f"{m}-seed{seed}"
@@ -193,43 +181,31 @@ def main(argv=None):
         start = time.time()
         if not data.exists():  # once here, not in every parallel run
             generate(data)
-        runs, times = {}, {}
-        with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-            futures = {pool.submit(train_and_eval, *options(*job)): job for job in order}
-            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                job = futures[future]
-                runs[job], times[label(*job)] = future.result()
-                print(f"[{i}/{len(order)}] {label(*job)} done ({time.time() - start:.0f} s)", flush=True)
-            summaries = [summarise(runs, args.methods, seeds_of)]
-            if args.episodes_extra:
-                name = f"eval_{args.episodes_extra}"
-                futures = {pool.submit(evaluate_again, options(*job)[0], name, NFES, args.episodes_extra): job
-                           for job in order}
-                again = {}
-                for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                    job = futures[future]
-                    again[job], seconds = future.result()
-                    times[label(*job)][f"{name}_s"] = seconds
-                    print(f"[{i}/{len(order)}] {label(*job)} scored on {args.episodes_extra} episodes "
-                          f"({time.time() - start:.0f} s)", flush=True)
-                summaries.append(summarise(again, args.methods, seeds_of))
+        done = run_files.run_jobs(train_and_eval, {job: options(*job) for job in order}, args.jobs, start=start,
+                                  name=lambda job: label(*job))
+        runs, times = {job: r[0] for job, r in done.items()}, {label(*job): r[1] for job, r in done.items()}
+        summaries = [summarise(runs, args.methods, seeds_of)]
+        if args.episodes_extra:
+            name = f"eval_{args.episodes_extra}"
+            again = run_files.run_jobs(evaluate_again, {job: (options(*job)[0], name, NFES, args.episodes_extra)
+                                                        for job in order}, args.jobs, start=start,
+                                       name=lambda job: label(*job), verb=f"scored on {args.episodes_extra} episodes")
+            for job, (_, seconds) in again.items():
+                times[label(*job)][f"{name}_s"] = seconds
+            summaries.append(summarise({job: r[0] for job, r in again.items()}, args.methods, seeds_of))
         table, per_seed, _ = summaries[0]
         ceiling = expert_ceiling(args.episodes)
         steps = {m: runs[m, args.seeds[0]]["step"] for m in args.methods}
-        seeds = (f"seed {args.seeds[0]}" if len(args.seeds) == 1
-                 else f"the mean over seeds {', '.join(map(str, args.seeds))}"
-                 + (f" ({', '.join(PAPER_NAMES.get(m, m) for m in args.one_seed)}: seed {args.seeds[0]} only)"
-                    if args.one_seed else ""))
+        seeds = run_files.seeds_text(args.seeds) + (
+            f" ({', '.join(PAPER_NAMES.get(m, m) for m in args.one_seed)}: seed {args.seeds[0]} only)"
+            if args.one_seed and len(args.seeds) > 1 else "")
         print(f"\nTable II, spherical Push-T, coverage (%) over {args.episodes} episodes, trained on {args.data}, "
               f"{epochs} epochs per run "
               f"({', '.join(f'{PAPER_NAMES.get(m, m)} {s} steps' for m, s in steps.items())}), {seeds} "
               f"({time.time() - start:.0f} s); ours, paper's in brackets; the expert on the same episodes:\n"
               + format_table(table, ceiling))
-        for (m, seed) in order:
-            t = times[label(m, seed)]
-            if t.get("train_s") is not None:
-                print(f"  {PAPER_NAMES.get(m, m)}" + (f" seed {seed}" if len(args.seeds) > 1 else "")
-                      + f": train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s")
+        run_files.print_times([(PAPER_NAMES.get(m, m) + (f" seed {seed}" if len(args.seeds) > 1 else ""),
+                                times[label(m, seed)]) for m, seed in order])
         second = {}
         if args.episodes_extra:
             table_extra, per_seed_extra, errors_extra = summaries[1]
@@ -238,7 +214,7 @@ def main(argv=None):
             second = {"extra": {"episodes": args.episodes_extra, "table": table_extra, "se": errors_extra,
                                 **({"table_seeds": per_seed_extra} if len(args.seeds) > 1 else {})}}
         (out / "table.json").write_text(json.dumps({"data": args.data, "epochs": epochs,
-                                                    **seed_keys(args.seeds, "table", per_seed),
+                                                    **run_files.seed_keys(args.seeds, table_seeds=per_seed),
                                                     "episodes": args.episodes, "nfe": NFES, "table": table,
                                                     "paper": PAPER, "expert": ceiling, "steps": steps, "times": times,
                                                     **second}, indent=2))

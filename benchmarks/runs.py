@@ -1,8 +1,9 @@
-"""One run of a table script: train.py, then eval.py, as subprocesses, resumable and kept once finished; and what
-the table scripts share to write their result files (benchmarks/results.py).
+"""One run of a table script: train.py, then eval.py, as subprocesses, resumable and kept once finished; the harness
+that the table scripts share around their runs; and what they share to write their result files
+(benchmarks/results.py).
 
     train_and_eval(folder, train_options, eval_options, epochs) -> (eval JSON, wall times)
-    evaluate_again(folder, name, nfe, episodes) -> (its eval JSON, wall time or None)
+    evaluate_again(folder, name, nfe, episodes, options) -> (its eval JSON, wall time or None)
 
 A run whose eval.json was written at `epochs` with the same evaluation options is kept as it is; a trained
 one asked for other evaluation options (more episodes, other NFE) is evaluated again without retraining; an
@@ -12,12 +13,20 @@ folder/times.json, from which record() takes them (a table re-recorded from kept
 time, not its own). evaluate_again scores a trained run once more, into its own file beside eval.json (a second,
 larger evaluation that leaves the table's own untouched), and adds its wall time to times.json.
 
-For the result files: command_line (the exact command that ran), example_commands (a run's train.py and eval.py
-as a user types them), seeded_row (a row's mean over seeds beside the per-seed values), budget_of (the training
-budget in a sentence, from the runs' eval JSON), publish_figure (the figure where the result file names it),
-key_of (a metric key from a name such as a task stage's).
+The table scripts' harness: parse (their options, those after `--` for train.py), run_jobs (the runs in parallel
+threads, each announced as it finishes), eval_options (eval.py's options of a table's runs), shared_folder (where
+a run that a table and its budget curve share lives), seeds_text and seed_keys (the seeds in a sentence and in a
+summary file), print_times (the runs' wall times), draw_budget (a budget curve's figure), write_summary (the
+script's summary file and figure), record (its result file, through benchmarks.results.record). For the result
+files: command_line (the exact command that ran), example_commands (a run's train.py and eval.py as a user types
+them), seeded_row (a row's mean over seeds beside the per-seed values), budget_of (the training budget in a
+sentence, from the runs' eval JSON), publish_figure (the figure where the result file names it), key_of (a metric
+key from a name such as a task stage's), OWN_SCHEDULE and full_budget_note (what a budget curve's budget and notes
+add).
 """
+import concurrent.futures
 import json
+import os
 import pathlib
 import re
 import shlex
@@ -85,6 +94,56 @@ def train_and_eval(folder, train_options, eval_options, epochs):
     return json.loads(scores.read_text()), times
 
 
+def parse(Args, argv, doc):
+    """A table script's command line: (argv, its Args from the options before `--`, the train.py options after it)."""
+    import cli
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    split = argv.index("--") if "--" in argv else len(argv)
+    return argv, cli.parse(Args, argv[:split], description=doc), argv[split + 1:]
+
+
+def run_jobs(work, jobs, parallel, name=str, verb="done", start=None):
+    """{job: work(*arguments)} for each job -> arguments of `jobs`, started in that order `parallel` at a time (0: one
+    per CPU core) in threads that wait on their subprocesses, in the order they finish, each announced as
+    "[i/n] <name(job)> <verb> (<seconds since start> s)"."""
+    start = time.time() if start is None else start
+    done = {}
+    with concurrent.futures.ThreadPoolExecutor(parallel or os.cpu_count()) as pool:
+        futures = {pool.submit(work, *arguments): job for job, arguments in jobs.items()}
+        for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
+            done[futures[future]] = future.result()
+            print(f"[{i}/{len(futures)}] {name(futures[future])} {verb} ({time.time() - start:.0f} s)", flush=True)
+    return done
+
+
+def eval_options(nfe, episodes=None, horizon=0):
+    """eval.py's options of a table's runs: the NFEs, the episodes where given, the horizon where not the task's (0)."""
+    return ["--nfe", *nfe, *(["--episodes", episodes] if episodes is not None else []),
+            *(["--horizon", horizon] if horizon else [])]
+
+
+def shared_folder(budget, name, epochs, seed, table=None, without_table=False):
+    """The folder of the run `name` (a method, a table's row) at `epochs` and `seed`: the table's,
+    table/<name>-seed<seed>, when table/table.json is at that budget (without_table: also while it has none), else
+    the budget curve's, budget/<name>-e<epochs>-seed<seed>; so that a table's run is its budget curve's point."""
+    if table is not None:
+        table_file = pathlib.Path(table) / "table.json"
+        if json.loads(table_file.read_text())["epochs"] == epochs if table_file.exists() else without_table:
+            return pathlib.Path(table) / f"{name}-seed{seed}"
+    return pathlib.Path(budget) / f"{name}-e{epochs}-seed{seed}"
+
+
+def seeds_text(seeds):
+    """The training seeds of a table in words: its seed, or the mean over its seeds."""
+    return f"seed {seeds[0]}" if len(seeds) == 1 else f"the mean over seeds {', '.join(map(str, seeds))}"
+
+
+def seed_keys(seeds, **several):
+    """A summary file's seeds: "seed" for one; "seeds" and `several` (such as each seed's table) for more."""
+    return {"seed": seeds[0]} if len(seeds) == 1 else {"seeds": list(seeds), **several}
+
+
 def _nfe_of(eval_options):
     """The NFEs of eval.py's options (its default, 1, where --nfe is not given)."""
     words, nfe = [str(o) for o in eval_options], []
@@ -96,11 +155,11 @@ def _nfe_of(eval_options):
     return nfe or [1]
 
 
-def evaluate_again(folder, name, nfe, episodes):
-    """A trained run (train_and_eval's folder) scored once more, on `episodes` episodes at each of `nfe`, by
-    eval.py into folder/<name>.json and folder/<name>.png; kept when that file already scored the run's
-    checkpoint step on as many episodes at every one of those NFEs. Returns (its eval JSON, eval.py's wall time,
-    None for a kept one)."""
+def evaluate_again(folder, name, nfe, episodes=None, options=()):
+    """A trained run (train_and_eval's folder) scored once more, on `episodes` episodes (None: the task's) at each
+    of `nfe` with eval.py's other `options`, by eval.py into folder/<name>.json and folder/<name>.png; kept when that
+    file already scored the run's checkpoint step on as many episodes at every one of those NFEs. Returns (its eval
+    JSON, eval.py's wall time, None for a kept one)."""
     folder = pathlib.Path(folder)
     scores = folder / f"{name}.json"
     step = json.loads((folder / "eval.json").read_text())["step"]
@@ -109,7 +168,8 @@ def evaluate_again(folder, name, nfe, episodes):
         if (earlier["step"] == step and earlier["episodes"] == episodes
                 and set(nfe) <= {r["nfe"] for r in earlier["results"]}):
             return earlier, None
-    cmd = [sys.executable, "eval.py", "--ckpt", str(folder), "--nfe", *map(str, nfe), "--episodes", str(episodes),
+    cmd = [sys.executable, "eval.py", "--ckpt", str(folder), "--nfe", *map(str, nfe),
+           *(["--episodes", str(episodes)] if episodes is not None else []), *map(str, options),
            "--json", str(scores), "--figure", str(folder / f"{name}.png"), "--threads", "1"]
     start = time.time()
     with open(folder / "log.txt", "a") as log:
@@ -171,6 +231,72 @@ def budget_of(scores, data=None, per="per run"):
     text = (f"{epochs}{' ' * bool(per)}{per} ({steps} steps of batch {batch}), UNet widths {widths}, peak learning "
             f"rate {rate} with a linear warm-up and a cosine decay")
     return text + (f"; demonstrations {_shown(data)}" if data is not None else "")
+
+
+def print_times(runs):
+    """Each run's train and eval wall times, runs: [(its name, train_and_eval's record)]; a run whose record has no
+    training time is left out."""
+    for name, times in runs:
+        if times.get("train_s") is not None:
+            print(f"  {name}: train {times['train_s']:.0f} s, eval {times['eval_s']:.0f} s")
+
+
+OWN_SCHEDULE = ("; one run per budget with its own warm-up and cosine decay (a run shorter than four warm-ups warms up "
+                "over a quarter of its steps)")
+"""what a budget curve's budget sentence adds to budget_of's"""
+
+
+def full_budget_note(what, nfes, full, unit=""):
+    """A budget curve's note of the paper's values at its full budget (full: {name: a value per NFE}, which the
+    result file keeps as paper_full_budget), or none without values."""
+    return [f"The paper's {what} at its full budget, NFE {', '.join(map(str, nfes))}: "
+            + "; ".join(f"{name} " + ", ".join(f"{{paper_full_budget[{name}][{i}]}}{unit}" for i in range(len(nfes)))
+                        for name in full) + "."] if full and nfes else []
+
+
+def draw_budget(path, curves, metric, paper, ylabel, title, legend="lower right", nfes=(1, 2, 5, 10)):
+    """A budget curve's figure: `metric` at NFE 1 and at NFE 10 against the training steps, a line per curve
+    (curves: {name: [{"steps", metric: a value per NFE of nfes}]}), the paper's value at its full budget dashed
+    (paper: {name: a value per NFE})."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
+    for ax, nfe in zip(axes, (1, 10)):
+        for i, (name, points) in enumerate(curves.items()):
+            ax.plot([p["steps"] for p in points], [p[metric][nfes.index(nfe)] for p in points], "o-", color=f"C{i}",
+                    label=name)
+            if name in paper:
+                ax.axhline(paper[name][nfes.index(nfe)], color=f"C{i}", ls="--", lw=1, label=f"{name}, paper")
+        ax.set_title(f"NFE {nfe}")
+        ax.set_xlabel("training steps (batch 64)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel(ylabel)
+    axes[1].legend(fontsize=8, loc=legend)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_summary(summary, data, figure, draw, name, results):
+    """A table script's own files beside its runs: `data` as JSON at `summary` and the figure that draw(figure)
+    makes, published as the result file `name`'s figure (publish_figure, whose path it returns)."""
+    summary.parent.mkdir(parents=True, exist_ok=True)
+    summary.write_text(json.dumps(data, indent=2))
+    draw(figure)
+    print(f"written: {summary}, {figure}")
+    return publish_figure(figure, name, results)
+
+
+def record(name, script, argv, example, load, results, code, **fields):
+    """benchmarks.results.record of a table script's result file `name`: as its commands the script's (python -m
+    benchmarks.<script> argv) and a run's train.py and eval.py (example), as its code `code` with this file and
+    the script's, its LoadSampler's timing, its --results folder; the other fields as given."""
+    return result_files.record(name, commands=[command_line(script, argv), *example], timing=load.summary(),
+                               code=[*code, "benchmarks/runs.py", f"benchmarks/{script}.py"],
+                               results=results_folder(results), **fields)
 
 
 def results_folder(option):
