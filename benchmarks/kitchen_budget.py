@@ -15,12 +15,8 @@ Table III values dashed beside (budget.png), writes budget.json and budget.png t
 file kitchen_budget.json to --results (benchmarks/results.py; the figure to docs/figures/kitchen_budget.png, or
 beside the result file when --results is another folder).
 """
-import concurrent.futures
 import dataclasses
-import json
-import os
 import statistics
-import sys
 import time
 
 import cli
@@ -71,27 +67,10 @@ def method_and_prior(run):
 
 def draw(results, path, episodes):
     """Success at NFE 1 and at NFE 10 against training steps, one line per row, the paper's entry dashed."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
-    for ax, nfe in zip(axes, (1, 10)):
-        for i, (run, points) in enumerate(results.items()):
-            color = f"C{i}"
-            ax.plot([p["steps"] for p in points], [p["success"][NFES.index(nfe)] for p in points], "o-",
-                    color=color, label=paper_name(run))
-            if run in PAPER:
-                ax.axhline(PAPER[run][NFES.index(nfe)], color=color, ls="--", lw=1, label=f"{paper_name(run)}, paper")
-        ax.set_title(f"NFE {nfe}")
-        ax.set_xlabel("training steps (batch 64)")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel(f"success rate (%, >= {kitchen.SUCCESS_SUBTASKS} subtasks)")
-    axes[1].legend(fontsize=8, loc="upper left")
-    fig.suptitle(f"Franka Kitchen, {episodes} episodes per point; dashed: the paper's Table III", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    run_files.draw_budget(path, {paper_name(run): points for run, points in results.items()}, "success",
+                          {paper_name(run): PAPER[run] for run in results if run in PAPER},
+                          f"success rate (%, >= {kitchen.SUCCESS_SUBTASKS} subtasks)",
+                          f"Franka Kitchen, {episodes} episodes per point; dashed: the paper's Table III", "upper left")
 
 
 def record(args, argv, results, done, example, load, figure):
@@ -108,41 +87,29 @@ def record(args, argv, results, done, example, load, figure):
                 rows.append({**run_files.seeded_row(f"{paper_name(run)} {point['steps']} steps", nfe, **per_seed),
                              "steps": point["steps"], "epochs": point["epochs"]})
     full = {paper_name(run): PAPER[run] for run in args.runs if run in PAPER}
-    notes = [f"The paper's Table III at its full budget, NFE {', '.join(map(str, NFES))}: "
-             + "; ".join(f"{name} " + ", ".join(f"{{paper_full_budget[{name}][{i}]}}" for i in range(len(NFES)))
-                         for name in full) + "."] if full else []
-    budget = (run_files.budget_of([d[0] for d in done.values()], data=args.data, per="") + "; one run per budget "
-              "with its own warm-up and cosine decay (a run shorter than four warm-ups warms up over a quarter of its "
-              "steps)")
-    return result_files.record(
-        "kitchen_budget", rows=rows, episodes=args.episodes,
+    notes = run_files.full_budget_note("Table III", NFES, full)
+    budget = run_files.budget_of([d[0] for d in done.values()], data=args.data, per="") + run_files.OWN_SCHEDULE
+    return run_files.record(
+        "kitchen_budget", "kitchen_budget", argv, example, load, args.results, rows=rows, episodes=args.episodes,
         metrics=[result_files.Metric("success", f"success % (p{kitchen.SUCCESS_SUBTASKS})", ".1f"),
                  *(result_files.Metric(f"p{k}", f"p{k} %", ".0f") for k in (1, 2, 3)),
-                 result_files.Metric("subtasks", "subtasks", ".2f")],
-        commands=[run_files.command_line("kitchen_budget", argv), *example], seeds=args.seeds, budget=budget,
+                 result_files.Metric("subtasks", "subtasks", ".2f")], seeds=args.seeds, budget=budget,
         code=["envs/kitchen.py", "envs/kitchen_data.py", "envs/kitchen_control.py", "envs/experts/kitchen.py",
-              "benchmarks/runs.py", "benchmarks/kitchen_table.py", "benchmarks/kitchen_budget.py"],
-        timing=load.summary(), figure=figure, notes=notes, extra={"paper_full_budget": full},
-        results=run_files.results_folder(args.results))
+              "benchmarks/kitchen_table.py"], figure=figure, notes=notes, extra={"paper_full_budget": full})
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    split = argv.index("--") if "--" in argv else len(argv)
-    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
+    argv, args, extra = run_files.parse(Args, argv, __doc__)
     rows = {run: method_and_prior(run) for run in args.runs}
-    table_file = ROOT / args.table / "table.json"
-    table_epochs = json.loads(table_file.read_text())["epochs"] if table_file.exists() else None
     out = ROOT / args.out
     jobs = {}
     for run, (method, prior) in rows.items():
         for epochs in args.epochs:
             for seed in args.seeds:
-                folder = (ROOT / args.table / f"{run}-seed{seed}" if epochs == table_epochs
-                          else out / f"{run}-e{epochs}-seed{seed}")
-                jobs[run, epochs, seed] = (folder, ["--task", "kitchen", "--method", method, "--prior", prior,
-                                                    "--data", args.data, "--seed", seed, *extra],
-                                           ["--nfe", *NFES, "--episodes", args.episodes], epochs)
+                jobs[run, epochs, seed] = (run_files.shared_folder(out, run, epochs, seed, table=ROOT / args.table),
+                                           ["--task", "kitchen", "--method", method, "--prior", prior,
+                                            "--data", args.data, "--seed", seed, *extra],
+                                           run_files.eval_options(NFES, args.episodes), epochs)
     order = sorted(jobs, key=lambda job: -job[1])  # the longest runs first
     several = len(args.seeds) > 1
     with result_files.LoadSampler() as load:
@@ -150,14 +117,9 @@ def main(argv=None):
         if not (ROOT / args.data).exists():  # once here, not in every parallel run
             from envs.experts.kitchen import generate
             generate(ROOT / args.data)
-        done = {}
-        with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-            futures = {pool.submit(train_and_eval, *jobs[job]): job for job in order}
-            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                run, epochs, seed = job = futures[future]
-                done[job] = future.result()
-                print(f"[{i}/{len(order)}] {paper_name(run)} at {epochs} epochs"
-                      + (f", seed {seed}," if several else "") + f" done ({time.time() - start:.0f} s)", flush=True)
+        done = run_files.run_jobs(train_and_eval, {job: jobs[job] for job in order}, args.jobs, start=start,
+                                  name=lambda job: f"{paper_name(job[0])} at {job[1]} epochs"
+                                  + (f", seed {job[2]}," if several else ""))
         results = {}
         for run in args.runs:
             results[run] = []
@@ -168,9 +130,8 @@ def main(argv=None):
                     "epochs": epochs, "steps": first[0]["step"], "train_s": first[1].get("train_s"),
                     "success": [statistics.fmean(e[i]["success"] for e in evaluations) for i in range(len(NFES))],
                     "subtasks": [statistics.fmean(e[i]["subtasks"] for e in evaluations) for i in range(len(NFES))]})
-        seeds = f"seed {args.seeds[0]}" if not several else f"the mean over seeds {', '.join(map(str, args.seeds))}"
-        lines = [f"Franka Kitchen against the training budget, {seeds}, success rate (%) over {args.episodes} "
-                 f"episodes, mean subtasks at the right ({time.time() - start:.0f} s)",
+        lines = [f"Franka Kitchen against the training budget, {run_files.seeds_text(args.seeds)}, success rate (%) "
+                 f"over {args.episodes} episodes, mean subtasks at the right ({time.time() - start:.0f} s)",
                  "Row               epochs  steps  train s " + "".join(f"| NFE {n:<3}" for n in NFES) + "| subtasks"]
         for run, points in results.items():
             for p in points:
@@ -181,14 +142,11 @@ def main(argv=None):
             if run in PAPER:
                 lines.append(f"{'  paper':<16}{'':>8} {'':>6} {'':>8} " + "".join(f"| {c:<7.1f}" for c in PAPER[run]))
         print("\n".join(lines))
-        out.mkdir(parents=True, exist_ok=True)
-        draw(results, out / "budget.png", args.episodes)
-        (out / "budget.json").write_text(json.dumps({"data": args.data, "seeds": list(args.seeds),
-                                                    "episodes": args.episodes, "nfe": NFES, "results": results,
-                                                    "paper": {r: PAPER[r] for r in args.runs if r in PAPER}},
-                                                   indent=2))
-        print(f"written: {out / 'budget.json'}, {out / 'budget.png'}")
-        figure = run_files.publish_figure(out / "budget.png", "kitchen_budget", args.results)
+        summary = {"data": args.data, "seeds": list(args.seeds), "episodes": args.episodes, "nfe": NFES,
+                   "results": results, "paper": {r: PAPER[r] for r in args.runs if r in PAPER}}
+        figure = run_files.write_summary(out / "budget.json", summary, out / "budget.png",
+                                         lambda path: draw(results, path, args.episodes), "kitchen_budget",
+                                         args.results)
     example = run_files.example_commands(*jobs[order[0]])
     path = record(args, argv, results, done, example, load, figure)
     print(f"written: {path}")

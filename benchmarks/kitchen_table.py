@@ -16,13 +16,10 @@ to the output folder, and the result file table3_kitchen.json to --results (benc
 and p1..p4, the share of episodes with at least 1..4 subtasks done; the figure to docs/figures/table3_kitchen.png,
 or beside the result file when --results is another folder).
 """
-import concurrent.futures
 import dataclasses
-import json
 import math
 import pathlib
 import statistics
-import sys
 import time
 
 import numpy as np
@@ -48,6 +45,7 @@ PAPER = {  # Table III of the paper: success rate (%) at NFE 1, 2, 5, 10
     "rmfp-x1-uni": [41.4, 43.4, 44.6, 48.9],
     "rmfp-x1-hemi": [41.7, 46.0, 47.7, 46.9],
 }
+SHARES = (1, 2, 3, 4)  # p1..p4: the share (%) of episodes with at least k subtasks done
 
 
 @dataclasses.dataclass
@@ -132,9 +130,6 @@ def plot(table, subtasks, nfes, ceiling, path):
     plt.close(fig)
 
 
-SHARES = (1, 2, 3, 4)  # p1..p4: the share (%) of episodes with at least k subtasks done
-
-
 def shares(scores):
     """{"p1": .., "p4": ..} of an evaluation (kitchen.subtask_shares of its per-episode counts, so that they agree
     with them in an eval.json written before evaluate returned p_k)."""
@@ -166,20 +161,15 @@ def record(args, argv, order, results, ceiling, example, load, figure):
     notes.append("pk: the share (%) of the episodes with at least k subtasks done; success: at least "
                  "{success_subtasks} (p{success_subtasks}).")
     budget = run_files.budget_of([results[key] for key in results], data=args.data)
-    return result_files.record(
-        "table3_kitchen", rows=rows, paper=paper, metrics=metrics, episodes=args.episodes,
-        commands=[run_files.command_line("kitchen_table", argv), *example], seeds=args.seeds, budget=budget,
-        code=["envs/kitchen.py", "envs/kitchen_data.py", "envs/kitchen_control.py", "envs/experts/kitchen.py",
-              "benchmarks/runs.py", "benchmarks/kitchen_table.py"],
-        timing=load.summary(), figure=figure, notes=notes,
-        extra={"expert": expert, "success_subtasks": kitchen.SUCCESS_SUBTASKS},
-        results=run_files.results_folder(args.results))
+    return run_files.record(
+        "table3_kitchen", "kitchen_table", argv, example, load, args.results, rows=rows, paper=paper,
+        metrics=metrics, episodes=args.episodes, seeds=args.seeds, budget=budget,
+        code=["envs/kitchen.py", "envs/kitchen_data.py", "envs/kitchen_control.py", "envs/experts/kitchen.py"],
+        figure=figure, notes=notes, extra={"expert": expert, "success_subtasks": kitchen.SUCCESS_SUBTASKS})
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    split = argv.index("--") if "--" in argv else len(argv)
-    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
+    argv, args, extra = run_files.parse(Args, argv, __doc__)
     epochs = args.epochs or kitchen.EPOCHS
     data = ROOT / args.data
     out = ROOT / args.out
@@ -189,7 +179,7 @@ def main(argv=None):
 
     def options(m, p, seed):
         train = ["--task", "kitchen", "--method", m, "--prior", p, "--data", args.data, "--seed", seed, *extra]
-        return out / f"{label(m, p)}-seed{seed}", train, ["--nfe", *args.nfe, "--episodes", args.episodes], epochs
+        return out / f"{label(m, p)}-seed{seed}", train, run_files.eval_options(args.nfe, args.episodes), epochs
 
     def named(run, seed):  # table.json's times: a run by its label, its other seeds' runs by label and seed
         return run if seed == args.seeds[0] else f"{run}-seed{seed}"
@@ -198,18 +188,13 @@ def main(argv=None):
         start = time.time()
         if not data.exists():  # once here, not in every parallel run
             generate(data)
-        results, times = {}, {}
-        with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-            # the longest trainings first (RMF's two network passes a step, then RFM, then RDP), so that the
-            # last job to finish is a short one; the table keeps the paper's row order
-            longest_first = sorted(jobs, key=lambda job: -COST.get(job[0], 0))
-            futures = {pool.submit(train_and_eval, *options(*job)): job for job in longest_first}
-            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                m, p, seed = futures[future]
-                run = label(m, p)
-                results[run, seed], times[named(run, seed)] = future.result()
-                print(f"[{i}/{len(jobs)}] {run}" + (f" seed {seed}" if several else "")
-                      + f" done ({time.time() - start:.0f} s)", flush=True)
+        # the longest trainings first (RMF's two network passes a step, then RFM, then RDP), so that the last job to
+        # finish is a short one; the table keeps the paper's row order
+        longest_first = sorted(jobs, key=lambda job: -COST.get(job[0], 0))
+        done = run_files.run_jobs(train_and_eval, {job: options(*job) for job in longest_first}, args.jobs,
+                                  start=start, name=lambda j: label(*j[:2]) + (f" seed {j[2]}" if several else ""))
+        results = {(label(m, p), seed): r[0] for (m, p, seed), r in done.items()}
+        times = {named(label(m, p), seed): r[1] for (m, p, seed), r in done.items()}
         order = [label(m, p) for m, p in runs]
         per_seed = {r: [[x["success"] for x in results[r, s]["results"]] for s in args.seeds] for r in order}
         table = {r: [statistics.fmean(c) for c in zip(*per_seed[r])] for r in order}
@@ -219,24 +204,19 @@ def main(argv=None):
         ceiling = expert_ceiling(args.episodes if args.expert_episodes < 0 else args.expert_episodes)
         times["expert_s"] = time.time() - expert_start
         steps = {r: results[r, args.seeds[0]]["step"] for r in order}
-        seeds = f"seed {args.seeds[0]}" if not several else f"the mean over seeds {', '.join(map(str, args.seeds))}"
         print(f"\nTable III, Franka Kitchen, success rate (%) over {args.episodes} episodes, {epochs} epochs per run "
-              f"({', '.join(f'{paper_name(r)} {s} steps' for r, s in steps.items())}), {seeds} "
+              f"({', '.join(f'{paper_name(r)} {s} steps' for r, s in steps.items())}), "
+              f"{run_files.seeds_text(args.seeds)} "
               f"({time.time() - start:.0f} s); ours, paper's in brackets; mean subtasks completed at the right; "
               f"the expert on the same episodes:\n" + format_table(table, subtasks, args.nfe, ceiling))
-        for (m, p, seed) in jobs:
-            t = times[named(label(m, p), seed)]
-            if t:
-                print(f"  {paper_name(label(m, p))}" + (f" seed {seed}" if several else "")
-                      + f": train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s")
-        seed_keys = {"seed": args.seeds[0]} if not several else {"seeds": list(args.seeds), "table_seeds": per_seed}
-        (out / "table.json").write_text(json.dumps({"epochs": epochs, **seed_keys, "episodes": args.episodes,
-                                                    "nfe": args.nfe, "table": table, "subtasks": subtasks,
-                                                    "paper": PAPER, "expert": ceiling, "steps": steps,
-                                                    "times": times}, indent=2))
-        plot(table, subtasks, args.nfe, ceiling, out / "nfe_sweep.png")
-        print(f"written: {out / 'table.json'}, {out / 'nfe_sweep.png'}")
-        figure = run_files.publish_figure(out / "nfe_sweep.png", "table3_kitchen", args.results)
+        run_files.print_times([(paper_name(label(m, p)) + (f" seed {seed}" if several else ""),
+                                times[named(label(m, p), seed)]) for m, p, seed in jobs])
+        summary = {"epochs": epochs, **run_files.seed_keys(args.seeds, table_seeds=per_seed),
+                   "episodes": args.episodes, "nfe": args.nfe, "table": table, "subtasks": subtasks, "paper": PAPER,
+                   "expert": ceiling, "steps": steps, "times": times}
+        figure = run_files.write_summary(out / "table.json", summary, out / "nfe_sweep.png",
+                                         lambda path: plot(table, subtasks, args.nfe, ceiling, path),
+                                         "table3_kitchen", args.results)
     example = run_files.example_commands(*options(*jobs[0]))
     path = record(args, argv, order, results, ceiling, example, load, figure)
     print(f"written: {path}")
