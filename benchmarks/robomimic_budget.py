@@ -15,21 +15,14 @@ point beside the curves; finished runs are kept and unfinished ones resume
 <task>_budget.json to --results (benchmarks/results.py; the figure to docs/figures/<task>_budget.png, or beside the
 result file when --results is another folder).
 """
-import concurrent.futures
 import dataclasses
-import json
-import pathlib
 import statistics
-import sys
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-
 import cli
-from envs import robomimic
 from policy import PAPER_NAMES
 from benchmarks import results as result_files, runs as run_files
-from benchmarks.robomimic_table import EXPERT_CODE, NFES, PAPER, expert_ceiling
+from benchmarks.robomimic_table import EXPERT_CODE, NFES, PAPER, expert_ceiling, task_paths
 from benchmarks.runs import train_and_eval
 
 
@@ -122,55 +115,38 @@ def record(args, argv, data, results, example, load, figure):
     paper = PAPER.get(args.task, {})
     shown = [n for n in args.nfe if n in NFES]
     full = {PAPER_NAMES.get(m, m): [paper[m][NFES.index(n)] for n in shown] for m in every_method(args) if m in paper}
-    notes = [f"The paper's success at its full budget, NFE {', '.join(map(str, shown))}: "
-             + "; ".join(f"{name} " + ", ".join(f"{{paper_full_budget[{name}][{i}]}}%" for i in range(len(shown)))
-                         for name in full) + "."] if full and shown else []
-    budget = (run_files.budget_of([results[key][0] for key in results], data=data, per="")
-              + "; one run per budget with its own warm-up and cosine decay (a run shorter than four warm-ups warms "
-              f"up over a quarter of its steps); evaluation episodes of at most {args.horizon or 700} steps")
+    notes = run_files.full_budget_note("success", shown, full, unit="%")
+    budget = (run_files.budget_of([results[key][0] for key in results], data=data, per="") + run_files.OWN_SCHEDULE
+              + f"; evaluation episodes of at most {args.horizon or 700} steps")
     ceiling = expert_ceiling(data)
-    return result_files.record(
-        f"{args.task}_budget", rows=rows, episodes=args.episodes,
+    return run_files.record(
+        f"{args.task}_budget", "robomimic_budget", argv, example, load, args.results, rows=rows,
+        episodes=args.episodes, seeds=args.seeds, budget=budget,
         metrics=[result_files.Metric("success", "success %", ".1f"),
                  *(result_files.Metric(key, f"{stage} %", ".1f") for key, stage in stage_names.items())],
-        commands=[run_files.command_line("robomimic_budget", argv), *example], seeds=args.seeds, budget=budget,
-        code=["envs/robomimic.py", *(EXPERT_CODE if ceiling is not None else []), "benchmarks/runs.py",
-              "benchmarks/robomimic_table.py", "benchmarks/robomimic_budget.py"],
-        timing=load.summary(), figure=figure, notes=notes, results=run_files.results_folder(args.results),
-        extra={"task": args.task, "paper_full_budget": full, "expert_success": ceiling})
+        code=["envs/robomimic.py", *(EXPERT_CODE if ceiling is not None else []), "benchmarks/robomimic_table.py"],
+        figure=figure, notes=notes, extra={"task": args.task, "paper_full_budget": full, "expert_success": ceiling})
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    split = argv.index("--") if "--" in argv else len(argv)
-    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
-    if args.task not in robomimic.ROBOSUITE:
-        raise SystemExit(f"--task must be one of {', '.join(robomimic.ROBOSUITE)}, got {args.task!r}")
-    data = ROOT / (args.data or robomimic.default_data(args.task))
-    out = ROOT / (args.out or f"runs/{args.task}_budget")
+    argv, args, extra = run_files.parse(Args, argv, __doc__)
+    data, out = task_paths(args, "budget")
     jobs = [(m, e, seed) for e in sorted(args.epochs, reverse=True) for seed in args.seeds
             for m in every_method(args) if e in budgets(args, m)]  # the longest first
-    horizon = ["--horizon", args.horizon] if args.horizon else []
     several = len(args.seeds) > 1
 
     def options(m, e, seed):
-        return (out / f"{m}-e{e}-seed{seed}",
+        return (run_files.shared_folder(out, m, e, seed),
                 ["--task", args.task, "--method", m, "--data", data, "--seed", seed, *extra],
-                ["--nfe", *args.nfe, "--episodes", args.episodes, *horizon], e)
+                run_files.eval_options(args.nfe, args.episodes, args.horizon), e)
 
     with result_files.LoadSampler() as load:
         start = time.time()
         if not data.exists():
             from envs.experts.robomimic import generate
             generate(args.task, data)
-        results = {}
-        with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-            futures = {pool.submit(train_and_eval, *options(*job)): job for job in jobs}
-            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                job = futures[future]
-                results[job] = future.result()
-                print(f"[{i}/{len(jobs)}] {job if several else job[:2]} done ({time.time() - start:.0f} s)",
-                      flush=True)
+        results = run_files.run_jobs(train_and_eval, {job: options(*job) for job in jobs}, args.jobs, start=start,
+                                     name=lambda job: job if several else job[:2])
         points = {m: [] for m in every_method(args)}
         for m in every_method(args):
             for e in budgets(args, m):
@@ -186,9 +162,9 @@ def main(argv=None):
                     point["success_seeds"] = {n: [b[n]["success"] for b in by_seed] for n in nfes}
                 points[m].append(point)
         paper = PAPER.get(args.task, {})
-        seeds = f"seed {args.seeds[0]}" if not several else f"the mean over seeds {', '.join(map(str, args.seeds))}"
         print(f"\n{args.task}: success (%) over {args.episodes} episodes of {args.horizon or 700} steps per point, "
-              f"{seeds} ({time.time() - start:.0f} s); paper's value at its full budget in brackets")
+              f"{run_files.seeds_text(args.seeds)} ({time.time() - start:.0f} s); paper's value at its full budget in "
+              "brackets")
         for m, rows in points.items():
             name = PAPER_NAMES.get(m, m)
             for r in rows:
@@ -198,14 +174,11 @@ def main(argv=None):
                     + "".join(f", {s} {v:.0f}" for s, v in r["stages"][str(n)].items()) for n in args.nfe)
                 times = f"train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s" if r["train_s"] else ""
                 print(f"{name:<7} {r['epochs']:>3} epochs {r['steps']:>6} steps | {cells} | {times}")
-        out.mkdir(parents=True, exist_ok=True)
-        seed_keys = {"seed": args.seeds[0]} if not several else {"seeds": list(args.seeds)}
-        (out / "budget.json").write_text(json.dumps({"task": args.task, "episodes": args.episodes, **seed_keys,
-                                                     "nfe": list(args.nfe), "points": points, "paper": paper},
-                                                    indent=2))
-        plot(out / "budget.png", args.task, points, paper, args.nfe)
-        print(f"written: {out / 'budget.json'}, {out / 'budget.png'}")
-        figure = run_files.publish_figure(out / "budget.png", f"{args.task}_budget", args.results)
+        summary = {"task": args.task, "episodes": args.episodes, **run_files.seed_keys(args.seeds),
+                   "nfe": list(args.nfe), "points": points, "paper": paper}
+        figure = run_files.write_summary(out / "budget.json", summary, out / "budget.png",
+                                         lambda path: plot(path, args.task, points, paper, args.nfe),
+                                         f"{args.task}_budget", args.results)
     example = run_files.example_commands(*options(*jobs[0]))
     path = record(args, argv, data, results, example, load, figure)
     print(f"written: {path}")

@@ -14,10 +14,8 @@ steps). A file's run lives in out/<file's stem>/<method>-e<E>-seed<S>; the task'
 resume (benchmarks/runs.py). Prints the table and writes the result file <task>_demos.json to --results
 (benchmarks/results.py).
 """
-import concurrent.futures
 import dataclasses
 import pathlib
-import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -26,7 +24,7 @@ import cli
 from envs import robomimic
 from policy import PAPER_NAMES
 from benchmarks import results as result_files, runs as run_files
-from benchmarks.robomimic_table import EXPERT_CODE, expert_ceiling
+from benchmarks.robomimic_table import EXPERT_CODE, check_task, expert_ceiling
 from benchmarks.runs import train_and_eval
 
 BATCH = 64  # train.py's default batch
@@ -42,14 +40,14 @@ class Args:
     """the training budget of every run, in steps of batch 64 (rounded to whole epochs of each file)"""
     method: str = "rmfp-v"
     """the method to train"""
+    seed: int = 0
+    """training seed"""
     nfe: tuple[int, ...] = (1, 10)
     """network evaluations per chunk at evaluation"""
     episodes: int = 20
     """evaluation episodes per score (the protocol's is 50)"""
     horizon: int = 0
     """steps per evaluation episode (0: the protocol's 700); shorter for tests only"""
-    seed: int = 0
-    """training seed"""
     jobs: int = 1
     """parallel train-and-evaluate processes"""
     out: str = ""
@@ -76,18 +74,15 @@ def epochs_for(steps, windows, batch=BATCH):
 
 def run_folder(args, path, epochs):
     """Where the run on demonstration file `path` at `epochs` lives (see the module docstring)."""
-    name = f"{args.method}-e{epochs}-seed{args.seed}"
-    if path.resolve() == (ROOT / robomimic.default_data(args.task)).resolve():
-        return ROOT / (args.budget_out or f"runs/{args.task}_budget") / name
-    return ROOT / (args.out or f"runs/{args.task}_demos") / path.stem / name
+    default = path.resolve() == (ROOT / robomimic.default_data(args.task)).resolve()
+    budget = (ROOT / (args.budget_out or f"runs/{args.task}_budget") if default
+              else ROOT / (args.out or f"runs/{args.task}_demos") / path.stem)
+    return run_files.shared_folder(budget, args.method, epochs, args.seed)
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    split = argv.index("--") if "--" in argv else len(argv)
-    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
-    if args.task not in robomimic.ROBOSUITE:
-        raise SystemExit(f"--task must be one of {', '.join(robomimic.ROBOSUITE)}, got {args.task!r}")
+    argv, args, extra = run_files.parse(Args, argv, __doc__)
+    check_task(args.task)
     if not args.data:
         raise SystemExit("--data: give at least one demonstration file")
     files = [ROOT / d for d in args.data]
@@ -98,23 +93,18 @@ def main(argv=None):
     batch = int(extra[extra.index("--batch-size") + 1]) if "--batch-size" in extra else BATCH
     sizes = {path: demonstrations(args.task, path) for path in files}
     epochs = {path: epochs_for(args.steps, sizes[path][1], batch) for path in files}
-    horizon = ["--horizon", args.horizon] if args.horizon else []
 
     def options(path):
         return (run_folder(args, path, epochs[path]),
                 ["--task", args.task, "--method", args.method, "--data", path, "--seed", args.seed, *extra],
-                ["--nfe", *args.nfe, "--episodes", args.episodes, *horizon], epochs[path])
+                run_files.eval_options(args.nfe, args.episodes, args.horizon), epochs[path])
 
     with result_files.LoadSampler() as load:
         start = time.time()
-        results = {}
-        with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-            # the largest file first: its epochs are the longest to load and shuffle, the steps alike
-            futures = {pool.submit(train_and_eval, *options(p)): p for p in sorted(files, key=lambda p: -sizes[p][1])}
-            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                path = futures[future]
-                results[path] = future.result()
-                print(f"[{i}/{len(files)}] {path.name} done ({time.time() - start:.0f} s)", flush=True)
+        # the largest file first: its epochs are the longest to load and shuffle, the steps alike
+        largest_first = sorted(files, key=lambda p: -sizes[p][1])
+        results = run_files.run_jobs(train_and_eval, {p: options(p) for p in largest_first}, args.jobs, start=start,
+                                     name=lambda path: path.name)
     name = PAPER_NAMES.get(args.method, args.method)
     print(f"\n{args.task}, {name}: success (%) over {args.episodes} episodes of {args.horizon or 700} steps, "
           f"seed {args.seed} ({time.time() - start:.0f} s)")
@@ -140,15 +130,12 @@ def main(argv=None):
               f"warm-up and cosine decay; evaluation episodes of at most {args.horizon or 700} steps; demonstrations "
               + "; ".join(f"{run_files._shown(p)} ({sizes[p][0]} episodes, {sizes[p][1]} windows)" for p in files))
     example = run_files.example_commands(*options(files[0]))
-    path = result_files.record(
-        f"{args.task}_demos", rows=rows, episodes=args.episodes,
+    path = run_files.record(
+        f"{args.task}_demos", "robomimic_demos", argv, example, load, args.results, rows=rows, episodes=args.episodes,
         metrics=[result_files.Metric("success", "success %", ".1f"),
                  *(result_files.Metric(key, f"{stage} %", ".1f") for key, stage in stage_names.items()),
-                 result_files.Metric("steps", "steps", "d")],
-        commands=[run_files.command_line("robomimic_demos", argv), *example], seeds=[args.seed], budget=budget,
-        code=["envs/robomimic.py", *EXPERT_CODE, "benchmarks/runs.py", "benchmarks/robomimic_table.py",
-              "benchmarks/robomimic_demos.py"],
-        timing=load.summary(), results=run_files.results_folder(args.results),
+                 result_files.Metric("steps", "steps", "d")], seeds=[args.seed], budget=budget,
+        code=["envs/robomimic.py", *EXPERT_CODE, "benchmarks/robomimic_table.py"],
         extra={"task": args.task, "method": args.method})
     print(f"written: {path}")
 

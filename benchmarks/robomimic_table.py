@@ -14,12 +14,10 @@ go to --jobs parallel processes of one torch thread each; --seeds trains every m
 gives the mean over them. Writes table.json to the output folder, and the result file (benchmarks/results.py:
 table4_toolhang.json, table5_transport.json, lift.json or can.json) to --results.
 """
-import concurrent.futures
 import dataclasses
 import json
 import pathlib
 import statistics
-import sys
 import time
 
 import h5py
@@ -68,6 +66,18 @@ class Args:
     """parallel train-and-evaluate processes"""
     results: str = run_files.DEFAULT_RESULTS
     """folder of the result file (benchmarks/results.py)"""
+
+
+def check_task(task):
+    if task not in robomimic.ROBOSUITE:
+        raise SystemExit(f"--task must be one of {', '.join(robomimic.ROBOSUITE)}, got {task!r}")
+
+
+def task_paths(args, kind):
+    """A Robomimic script's task, checked, and its (demonstrations, output folder): --data or the task's default
+    recording, --out or runs/<task>_<kind>."""
+    check_task(args.task)
+    return ROOT / (args.data or robomimic.default_data(args.task)), ROOT / (args.out or f"runs/{args.task}_{kind}")
 
 
 def expert_ceiling(data):
@@ -122,32 +132,24 @@ def record(args, argv, data, runs, ceiling, example, load):
               + f"; state observations; evaluation episodes of at most {horizon} steps")
     notes = (["The scripted expert succeeded in {expert_success:.0f}% of its recording's episodes."]
              if ceiling is not None else [])
-    return result_files.record(
-        RESULT_NAME.get(args.task, args.task), rows=rows, paper=paper, metrics=metrics, episodes=args.episodes,
-        commands=[run_files.command_line("robomimic_table", argv), *example], seeds=args.seeds, budget=budget,
-        code=["envs/robomimic.py", *(EXPERT_CODE if ceiling is not None else []), "benchmarks/runs.py",
-              "benchmarks/robomimic_table.py"],
-        timing=load.summary(), notes=notes, results=run_files.results_folder(args.results),
+    return run_files.record(
+        RESULT_NAME.get(args.task, args.task), "robomimic_table", argv, example, load, args.results, rows=rows,
+        paper=paper, metrics=metrics, episodes=args.episodes, seeds=args.seeds, budget=budget,
+        code=["envs/robomimic.py", *(EXPERT_CODE if ceiling is not None else [])], notes=notes,
         extra={"task": args.task, "expert_success": ceiling, "horizon": horizon})
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    split = argv.index("--") if "--" in argv else len(argv)
-    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
-    if args.task not in robomimic.ROBOSUITE:
-        raise SystemExit(f"--task must be one of {', '.join(robomimic.ROBOSUITE)}, got {args.task!r}")
+    argv, args, extra = run_files.parse(Args, argv, __doc__)
+    data, out = task_paths(args, "table")
     epochs = args.epochs or robomimic.EPOCHS
-    data = ROOT / (args.data or robomimic.default_data(args.task))
-    out = ROOT / (args.out or f"runs/{args.task}_table")
     order = [(m, seed) for seed in args.seeds
              for m in sorted(args.methods, key=lambda m: not m.startswith("rmfp"))]  # the slowest runs first
     several = len(args.seeds) > 1
 
     def options(m, seed):
         return (out / f"{m}-seed{seed}", ["--task", args.task, "--method", m, "--data", data, "--seed", seed, *extra],
-                ["--nfe", *NFES, "--episodes", args.episodes, *(["--horizon", args.horizon] if args.horizon else [])],
-                epochs)
+                run_files.eval_options(NFES, args.episodes, args.horizon), epochs)
 
     def named(m, seed):  # table.json's times: a method's run by its name, its other seeds' by name and seed
         return m if seed == args.seeds[0] else f"{m}-seed{seed}"
@@ -157,13 +159,9 @@ def main(argv=None):
         if not data.exists():
             from envs.experts.robomimic import generate
             generate(args.task, data, episodes=args.demos or None)
-        runs, times = {}, {}
-        with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-            futures = {pool.submit(train_and_eval, *options(*job)): job for job in order}
-            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                job = futures[future]
-                runs[job], times[named(*job)] = future.result()
-                print(f"[{i}/{len(order)}] {named(*job)} done ({time.time() - start:.0f} s)", flush=True)
+        runs = run_files.run_jobs(train_and_eval, {job: options(*job) for job in order}, args.jobs, start=start,
+                                  name=lambda job: named(*job))
+        runs, times = {job: r[0] for job, r in runs.items()}, {named(*job): r[1] for job, r in runs.items()}
         per_seed = {m: [[r["success"] for r in runs[m, s]["results"]] for s in args.seeds] for m in args.methods}
         table = {m: [statistics.fmean(c) for c in zip(*per_seed[m])] for m in args.methods}
         stages = {m: {name: [statistics.fmean(runs[m, s]["results"][i]["stages"][name] for s in args.seeds)
@@ -174,21 +172,18 @@ def main(argv=None):
         steps = {m: runs[m, args.seeds[0]]["step"] for m in args.methods}
         horizon = args.horizon or robomimic.ROBOSUITE[args.task]["horizon"]
         budgets = ", ".join(f"{PAPER_NAMES.get(m, m)} {s} steps" for m, s in steps.items())
-        seeds = f"seed {args.seeds[0]}" if not several else f"the mean over seeds {', '.join(map(str, args.seeds))}"
         print(f"\n{TABLE_NAME.get(args.task, args.task.capitalize())}, state observations, success rate (%) over "
-              f"{args.episodes} episodes of at most {horizon} steps, {epochs} epochs per run ({budgets}), {seeds} "
+              f"{args.episodes} episodes of at most {horizon} steps, {epochs} epochs per run ({budgets}), "
+              f"{run_files.seeds_text(args.seeds)} "
               f"({time.time() - start:.0f} s); ours, paper's in brackets"
               + ("; the expert on its recording:" if ceiling is not None else ":") + "\n"
               + format_table(args.task, table, ceiling))
         if stages:
             print(format_stages(stages))
-        for m, seed in order:
-            t = times[named(m, seed)]
-            if t:
-                print(f"  {PAPER_NAMES.get(m, m)}" + (f" seed {seed}" if several else "")
-                      + f": train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s")
-        seed_keys = {"seed": args.seeds[0]} if not several else {"seeds": list(args.seeds), "table_seeds": per_seed}
-        (out / "table.json").write_text(json.dumps({"task": args.task, "epochs": epochs, **seed_keys,
+        run_files.print_times([(PAPER_NAMES.get(m, m) + (f" seed {seed}" if several else ""), times[named(m, seed)])
+                               for m, seed in order])
+        (out / "table.json").write_text(json.dumps({"task": args.task, "epochs": epochs,
+                                                    **run_files.seed_keys(args.seeds, table_seeds=per_seed),
                                                     "episodes": args.episodes, "horizon": horizon, "nfe": NFES,
                                                     "table": table, "stages": stages, "paper": PAPER.get(args.task),
                                                     "expert": ceiling, "steps": steps, "times": times}, indent=2))
