@@ -13,18 +13,14 @@ then eval.py at NFE 1, 2, 5 and 10; runs are kept and resumed as lasa_table.py's
 Prints, per arm and NFE, the median over characters of each run's median DTW and Jerk over starts (for the
 pole weight: each seed's, then their mean), and writes ablations.json to --out.
 """
-import concurrent.futures
 import dataclasses
 import json
-import os
-import subprocess
-import sys
 import time
 
 import numpy as np
 
 import cli
-from benchmarks.runs import ROOT, train_and_eval
+from benchmarks.runs import ROOT, evaluate_again, run_jobs, train_and_eval
 from envs.lasa import BENCHMARK, EPOCHS
 from policy import PAPER_NAMES
 
@@ -47,17 +43,6 @@ class Args:
     """parallel runs of one thread each (default: one per CPU core)"""
 
 
-def evaluate_leading(folder):
-    """The run's scores on the leading DDIM grid, in eval_leading.json (computed once)."""
-    path = folder / "eval_leading.json"
-    if not path.exists():
-        with open(folder / "log.txt", "a") as log:
-            subprocess.run([sys.executable, "eval.py", "--ckpt", str(folder), "--nfe", *map(str, NFES),
-                            "--ddim-spacing", "leading", "--threads", "1", "--json", str(path),
-                            "--figure", str(folder / "eval_leading.png")], cwd=ROOT, stdout=log, stderr=log, check=True)
-    return json.loads(path.read_text())
-
-
 def one_run(out, arm, shape, seed, epochs):
     # a diffusion run is trained (and first evaluated) with the trailing grid, then evaluated on the leading one
     method, extra = {"rmfp-v": ("rmfp-v", []), "rmfp-v-weighted": ("rmfp-v", ["--weight-velocity"])}.get(
@@ -67,7 +52,8 @@ def one_run(out, arm, shape, seed, epochs):
     scores, _ = train_and_eval(folder, options, ["--nfe", *NFES], epochs)
     runs = {(arm, shape, seed): scores}
     if arm not in ("rmfp-v", "rmfp-v-weighted"):
-        runs[(f"{arm} leading", shape, seed)] = evaluate_leading(folder)
+        runs[(f"{arm} leading", shape, seed)] = evaluate_again(folder, "eval_leading", NFES,
+                                                               options=["--ddim-spacing", "leading"])[0]
     return runs
 
 
@@ -100,11 +86,10 @@ def main(argv=None):
     jobs = [(arm, shape, seed) for seed in args.seeds for arm in ("rmfp-v", "rmfp-v-weighted") for shape in args.shapes]
     jobs += [(arm, shape, args.seeds[0]) for arm in args.diffusion for shape in args.shapes]
     start, runs = time.time(), {}
-    with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-        futures = {pool.submit(one_run, out, *job, epochs): job for job in jobs}
-        for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-            runs.update(future.result())
-            print(f"[{i}/{len(jobs)}] {' '.join(map(str, futures[future]))} done ({time.time() - start:.0f} s)", flush=True)
+    done = run_jobs(one_run, {job: (out, *job, epochs) for job in jobs}, args.jobs, start=start,
+                    name=lambda job: " ".join(map(str, job)))
+    for scores in done.values():
+        runs.update(scores)
     table = {}
     for arm in ("rmfp-v", "rmfp-v-weighted"):
         per_seed = [medians(runs, arm, seed) for seed in args.seeds]

@@ -13,13 +13,9 @@ result file when --results is another folder). The diffusion baselines are optio
 for a sixth of the default budget (a rough table in under 30 minutes on 2 cores; a run that short warms up over a
 quarter of its steps, train.py's warmup_cosine); extra options after -- go to train.py.
 """
-import concurrent.futures
 import dataclasses
-import json
-import os
 import pathlib
 import statistics
-import sys
 import time
 
 import numpy as np
@@ -112,11 +108,6 @@ def plot(table, path):
     plt.close(fig)
 
 
-def seed_keys(seeds, per_seed):
-    """table.json's seeds: "seed" as before for one; "seeds" and the table of each seed for several."""
-    return {"seed": seeds[0]} if len(seeds) == 1 else {"seeds": list(seeds), "per_seed": per_seed}
-
-
 def record(args, argv, epochs, per_seed, runs, example, load, figure):
     """results/table1_lasa.json: a row per method and NFE, the mean over seeds of the median DTW and Jerk."""
     rows, paper = [], []
@@ -129,50 +120,39 @@ def record(args, argv, epochs, per_seed, runs, example, load, figure):
                 paper.append({"method": name, "nfe": nfe, "dtw": PAPER[method][i][0], "jerk": PAPER[method][i][1]})
     characters = f"{len(args.shapes)} character{'s' * (len(args.shapes) != 1)}"
     budget = run_files.budget_of(list(runs.values())) + f"; {characters}, one run each per method and seed"
-    return results.record(
-        "table1_lasa", rows=rows, paper=paper,
-        metrics=[results.Metric("dtw", "DTW", ".3f"), results.Metric("jerk", "Jerk", ".0f")],
-        commands=[run_files.command_line("lasa_table", argv), *example], seeds=args.seeds, budget=budget,
-        code=["envs/lasa.py", "benchmarks/runs.py", "benchmarks/lasa_table.py"], timing=load.summary(),
-        figure=figure, extra={"shapes": list(args.shapes), "epochs": epochs},
-        results=run_files.results_folder(args.results))
+    return run_files.record(
+        "table1_lasa", "lasa_table", argv, example, load, args.results, rows=rows, paper=paper,
+        metrics=[results.Metric("dtw", "DTW", ".3f"), results.Metric("jerk", "Jerk", ".0f")], seeds=args.seeds,
+        budget=budget, code=["envs/lasa.py"], figure=figure, extra={"shapes": list(args.shapes), "epochs": epochs})
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    split = argv.index("--") if "--" in argv else len(argv)
-    args, extra = cli.parse(Args, argv[:split], description=__doc__), argv[split + 1:]
+    argv, args, extra = run_files.parse(Args, argv, __doc__)
     epochs = args.epochs or (max(1, default_epochs() // 6) if args.quick else default_epochs())
     out = ROOT / args.out
     jobs = [(m, s, seed) for seed in args.seeds for s in args.shapes for m in args.methods]
 
     def options(m, s, seed):
         return (out / f"{s}-{m}-seed{seed}", ["--task", "lasa", "--method", m, "--data", s, "--seed", seed, *extra],
-                ["--nfe", *NFES], epochs)
+                run_files.eval_options(NFES), epochs)
 
     with results.LoadSampler() as load:
-        start, runs = time.time(), {}
-        with concurrent.futures.ThreadPoolExecutor(args.jobs or os.cpu_count()) as pool:
-            futures = {pool.submit(train_and_eval, *options(*job)): job for job in jobs}
-            for i, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                runs[futures[future]] = future.result()[0]
-                m, s, seed = futures[future]
-                print(f"[{i}/{len(jobs)}] {s} {m}" + (f" seed {seed}" if len(args.seeds) > 1 else "")
-                      + f" done ({time.time() - start:.0f} s)", flush=True)
+        start = time.time()
+        done = run_files.run_jobs(train_and_eval, {job: options(*job) for job in jobs}, args.jobs, start=start,
+                                  name=lambda j: f"{j[1]} {j[0]}" + (f" seed {j[2]}" if len(args.seeds) > 1 else ""))
+        runs = {job: r[0] for job, r in done.items()}
         table, per_seed = summarise(runs, args.methods, args.seeds)
         text = format_table(table)
-        seeds = (f"seed {args.seeds[0]}" if len(args.seeds) == 1
-                 else f"the mean over seeds {', '.join(map(str, args.seeds))}")
-        print(f"\nTable I, spherical LASA, {len(args.shapes)} characters, {epochs} epochs per run, {seeds} "
+        print(f"\nTable I, spherical LASA, {len(args.shapes)} characters, {epochs} epochs per run, "
+              f"{run_files.seeds_text(args.seeds)} "
               f"({time.time() - start:.0f} s); ours, paper's in brackets:\n{text}")
         per_shape = {f"{s} {m}" + (f" seed{seed}" if len(args.seeds) > 1 else ""):
                      [{k: r[k] for k in ("nfe", "dtw", "jerk")} for r in run["results"]]
                      for (m, s, seed), run in sorted(runs.items(), key=lambda kv: (kv[0][2], kv[0][1], kv[0][0]))}
-        (out / "table.json").write_text(json.dumps({"epochs": epochs, **seed_keys(args.seeds, per_seed), "nfe": NFES,
-                                                    "table": table, "paper": PAPER, "runs": per_shape}, indent=2))
-        plot(table, out / "nfe_sweep.png")
-        print(f"written: {out / 'table.json'}, {out / 'nfe_sweep.png'}")
-        figure = run_files.publish_figure(out / "nfe_sweep.png", "table1_lasa", args.results)
+        summary = {"epochs": epochs, **run_files.seed_keys(args.seeds, per_seed=per_seed), "nfe": NFES,
+                   "table": table, "paper": PAPER, "runs": per_shape}
+        figure = run_files.write_summary(out / "table.json", summary, out / "nfe_sweep.png",
+                                         lambda path: plot(table, path), "table1_lasa", args.results)
     example = run_files.example_commands(*options(*jobs[0]))
     path = record(args, argv, epochs, per_seed, runs, example, load, figure)
     print(f"written: {path}")
