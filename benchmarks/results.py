@@ -45,34 +45,33 @@ PAGE = ROOT / "RESULTS.md"
 CORE = ("manifolds.py", "priors.py", "nets.py", "rfmp.py", "rmfp.py", "rdp.py", "policy.py", "checkpoint.py",
         "train.py", "eval.py", "run_control.py", "envs/__init__.py")
 
-# the page's sections in order: result name -> (title, the command that measures it)
-SECTIONS = {
-    "table1_lasa": ("Table I: spherical LASA", "python -m benchmarks.lasa_table"),
-    "table2_pusht": ("Table II: spherical Push-T", "python -m benchmarks.pusht_table"),
-    "pusht_budget": ("Push-T against the training budget", "python -m benchmarks.pusht_budget"),
-    "pusht_ablation": ("Push-T: what moves RMF's one-NFE entries", "python -m benchmarks.pusht_ablation"),
-    "table3_kitchen": ("Table III: Franka Kitchen", "python -m benchmarks.kitchen_table"),
-    "kitchen_budget": ("Franka Kitchen against the training budget", "python -m benchmarks.kitchen_budget"),
-    "kitchen_labels": ("Kitchen: pose labels of joint-space demonstrations, replayed",
-                       "python -m benchmarks.kitchen_labels --expert 40 --labels setpoint-step next"),
-    "table4_toolhang": ("Table IV: Robomimic Tool Hang", "python -m benchmarks.robomimic_table --task toolhang"),
-    "toolhang_budget": ("Tool Hang against the training budget", "python -m benchmarks.robomimic_budget --task toolhang"),
-    "toolhang_demos": ("Tool Hang: how many demonstrations",
-                       "python -m benchmarks.robomimic_demos --task toolhang --data data/toolhang_expert_50.hdf5 "
-                       "data/toolhang_expert.hdf5"),
-    "toolhang_failures": ("Tool Hang: where the policies fail",
-                          "python -m benchmarks.toolhang_failures --runs runs/toolhang_budget/rmfp-v-e24-seed0"),
-    "table5_transport": ("Table V: Robomimic Transport", "python -m benchmarks.robomimic_table --task transport"),
-    "transport_budget": ("Transport against the training budget",
-                         "python -m benchmarks.robomimic_budget --task transport"),
-    "lift": ("Robomimic Lift (not in the paper: the pipeline learns)", "python -m benchmarks.robomimic_table --task lift"),
-    "can": ("Robomimic Can (not in the paper: the pipeline learns)", "python -m benchmarks.robomimic_table --task can"),
-    "latency": ("Speed: one chunk's latency", "python -m benchmarks.latency"),
-    "train_step": ("Speed: one training step", "python -m benchmarks.train_step"),
-    "eval_workers": ("Speed: evaluation in worker processes", "python -m benchmarks.eval_workers"),
-    "eval_workers_kitchen": ("Speed: Kitchen's evaluation in worker processes",
-                             "python -m benchmarks.eval_workers --task kitchen --episodes 50"),
-}
+# the page's sections in order, a line each (a backslash goes on with the next): result name | title | the
+# command that measures it
+SECTIONS = {name: (title, command) for name, title, command in (line.split(" | ") for line in """\
+table1_lasa | Table I: spherical LASA | python -m benchmarks.lasa_table
+table2_pusht | Table II: spherical Push-T | python -m benchmarks.pusht_table
+pusht_budget | Push-T against the training budget | python -m benchmarks.pusht_budget
+pusht_ablation | Push-T: what moves RMF's one-NFE entries | python -m benchmarks.pusht_ablation
+table3_kitchen | Table III: Franka Kitchen | python -m benchmarks.kitchen_table
+kitchen_budget | Franka Kitchen against the training budget | python -m benchmarks.kitchen_budget
+kitchen_labels | Kitchen: pose labels of joint-space demonstrations, replayed | python -m benchmarks.kitchen_labels \
+--expert 40 --labels setpoint-step next
+table4_toolhang | Table IV: Robomimic Tool Hang | python -m benchmarks.robomimic_table --task toolhang
+toolhang_budget | Tool Hang against the training budget | python -m benchmarks.robomimic_budget --task toolhang
+toolhang_demos | Tool Hang: how many demonstrations | python -m benchmarks.robomimic_demos --task toolhang --data \
+data/toolhang_expert_50.hdf5 data/toolhang_expert.hdf5
+toolhang_failures | Tool Hang: where the policies fail | python -m benchmarks.toolhang_failures --runs \
+runs/toolhang_budget/rmfp-v-e24-seed0
+table5_transport | Table V: Robomimic Transport | python -m benchmarks.robomimic_table --task transport
+transport_budget | Transport against the training budget | python -m benchmarks.robomimic_budget --task transport
+lift | Robomimic Lift (not in the paper: the pipeline learns) | python -m benchmarks.robomimic_table --task lift
+can | Robomimic Can (not in the paper: the pipeline learns) | python -m benchmarks.robomimic_table --task can
+latency | Speed: one chunk's latency | python -m benchmarks.latency
+train_step | Speed: one training step | python -m benchmarks.train_step
+eval_workers | Speed: evaluation in worker processes | python -m benchmarks.eval_workers
+eval_workers_kitchen | Speed: Kitchen's evaluation in worker processes | python -m benchmarks.eval_workers --task \
+kitchen --episodes 50
+""".splitlines())}
 
 
 def _code_of(source):

@@ -46,7 +46,7 @@ def written(tmp_path, monkeypatch, notes=()):
                           commands=["python -m benchmarks.lasa_table"], seeds=[0, 1], budget="100 epochs",
                           code=["m.py"], paper=[{"method": "RMF-x1", "nfe": 1, "dtw": 0.022}], notes=notes,
                           timing={"wall_s": 600.0, "load_average": {"min": 1.0, "mean": 1.5, "max": 2.0}},
-                          results=tmp_path / "results", runs=[])  # no runs: the timing and commit are its own
+                          results=tmp_path / "results", runs=[], configurations=[])  # none of this process's runs
     return path, code
 
 
