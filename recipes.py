@@ -52,6 +52,8 @@ class Recipe:
     warm_start: float = 0.0
     """the anchor term alone (one forward with a graph, about RFMP's cost a step) for this share of the run, then
     the full loss; 0 is off"""
+    heads: tuple[str, ...] = ("v", "x1")
+    """the heads the recipe changes; on another head it trains the paper's recipe"""
 
 
 RECIPES = {recipe.name: recipe for recipe in (
@@ -63,11 +65,17 @@ RECIPES = {recipe.name: recipe for recipe in (
     Recipe("aligned", long_share=0.1),
     Recipe("semi-ramp", semi_ramp=0.3),
     Recipe("warm-start", warm_start=0.2),
+    # what the LASA screening recommends (RESULTS.md, "Beyond the paper"): the EMA target on the velocity head,
+    # whose one jump and field it improved; the paper's on the endpoint head, which no recipe tried improved
+    Recipe("fast", target="ema", heads=("v",)),
 )}
 
 
-def is_paper(recipe):
-    return dataclasses.replace(recipe, name="paper") == Recipe()
+def is_paper(recipe, head=None):
+    """Whether the recipe trains the paper's recipe (on `head`, where given)."""
+    if head is not None and head not in recipe.heads:
+        return True
+    return dataclasses.replace(recipe, name="paper", heads=Recipe().heads) == Recipe()
 
 
 def draw(recipe, method, shape, progress, dtype=torch.float32, device=None):
@@ -75,6 +83,8 @@ def draw(recipe, method, shape, progress, dtype=torch.float32, device=None):
     semigroup interval (a cap on its length, a share moved to (0, 1)); the same random stream as method.draw
     until then, so that the paper's recipe draws exactly what rmfp.RMFP.draw draws."""
     d = method.draw(shape, dtype, device)
+    if is_paper(recipe, getattr(method, "head", None)):
+        return d
     if not {"s", "r", "t"} <= set(d) or not (recipe.curriculum or recipe.long_share):
         return d
     s, r, t = d["s"], d["r"], d["t"]
@@ -103,7 +113,7 @@ def weights(recipe, method, progress):
 def state(recipe, method, progress):
     """What the recipe moves at this point of the run, for the training curves: the weight of L_semi and the cap
     on the semigroup interval's length ({} for the paper's recipe, which moves nothing)."""
-    if is_paper(recipe):
+    if is_paper(recipe, getattr(method, "head", None)):
         return {}
     cap = 0.1 + 0.9 * progress / recipe.curriculum if recipe.curriculum and progress < recipe.curriculum else 1.0
     return {"lambda_semi": weights(recipe, method, progress)[1], "interval_cap": cap}
@@ -138,7 +148,7 @@ def recipe_loss(recipe, method, net, a0, a1, cond, draws, progress, ema=None):
     """The loss of one step under a recipe: rmfp.RMFP.loss itself for the paper's recipe (and for the baselines,
     which no recipe changes); otherwise the same two evaluations with a graph, the anchor at s_anchor and the
     jump s -> t, with the recipe's target, weights and per-sample weights."""
-    if is_paper(recipe) or not isinstance(method, rmfp.RMFP):
+    if not isinstance(method, rmfp.RMFP) or is_paper(recipe, method.head):
         return method.loss(net, a0, a1, cond, draws)
     M, head, n, d = method.manifold, method.head, a0.shape[0], draws
     lambda_anchor, lambda_semi = weights(recipe, method, progress)

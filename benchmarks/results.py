@@ -66,8 +66,15 @@ table5_transport | Table V: Robomimic Transport | python -m benchmarks.robomimic
 transport_budget | Transport against the training budget | python -m benchmarks.robomimic_budget --task transport
 lift | Robomimic Lift (not in the paper: the pipeline learns) | python -m benchmarks.robomimic_table --task lift
 can | Robomimic Can (not in the paper: the pipeline learns) | python -m benchmarks.robomimic_table --task can
+lasa_recipes | Beyond the paper: one step sooner, the training recipes on LASA | python -m benchmarks.lasa_recipes
+table1_lasa_fast | Beyond the paper: one step sooner, Table I under --recipe fast | python -m benchmarks.lasa_table \
+--methods rmfp-v --recipe fast
+consistency | Beyond the paper: one step sooner, the one jump against K jumps | python -m benchmarks.consistency \
+--runs runs/lasa_recipes/WShape-rmfp-x1-paper-seed0
 latency | Speed: one chunk's latency | python -m benchmarks.latency
 train_step | Speed: one training step | python -m benchmarks.train_step
+train_step_recipes | Speed: the training recipes' steps | python -m benchmarks.train_step --name train_step_recipes \
+--arms rmfp-x1:legs4
 eval_workers | Speed: evaluation in worker processes | python -m benchmarks.eval_workers
 eval_workers_kitchen | Speed: Kitchen's evaluation in worker processes | python -m benchmarks.eval_workers --task \
 kitchen --episodes 50

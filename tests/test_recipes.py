@@ -198,3 +198,15 @@ def test_the_gaussian_skip_is_the_flat_exact_velocity_for_gaussian_data():
     h = net(point, (torch.tensor([s]), torch.tensor([1.0])), None)
     assert torch.allclose(h, torch.tensor([[[c_skip * (c - 0.2)]]]))
     assert torch.allclose(net(point, (torch.tensor([1.0]), torch.tensor([1.0])), None), -torch.tensor([[[c - 0.2]]]))
+
+
+def test_fast_is_the_ema_target_on_the_velocity_head_and_the_papers_on_the_endpoint_head():
+    M, a0, a1 = chunks()
+    fast, teacher = recipes.RECIPES["fast"], Net()
+    for head, same_as in (("v", "ema-target"), ("x1", "paper")):
+        method, net = rmfp.RMFP(M, head), Net()
+        d = method.draw(a1.shape)
+        mine, _ = recipes.recipe_loss(fast, method, net, a0, a1, None, d, 0.5, ema=teacher)
+        theirs, _ = recipes.recipe_loss(recipes.RECIPES[same_as], method, net, a0, a1, None, d, 0.5, ema=teacher)
+        assert torch.equal(mine, theirs)
+    assert recipes.is_paper(fast, "x1") and not recipes.is_paper(fast, "v") and not recipes.is_paper(fast)
