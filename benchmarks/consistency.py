@@ -138,6 +138,7 @@ def main(argv=None):
         budget=f"{args.windows} training windows a run, one a_0 each; the runs' own budgets (step in the rows)",
         code=["benchmarks/consistency.py", "recipes.py"], timing=load.summary(), figure=figure,
         configurations=configurations, results=run_files.results_folder(args.results),
+        runs=[run for run in args.runs if (pathlib.Path(run) / "times.json").exists()],  # their training commits
         notes=["Distances are per chunk point on the action manifold (radians on S^2), the mean over the windows' "
                "points; the rows give the median beside it. The row at K = 1 has 0 to the one jump by definition."])
     return rows

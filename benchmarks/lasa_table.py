@@ -26,7 +26,6 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 import cli
-import recipes
 from envs.lasa import BENCHMARK
 from policy import PAPER_NAMES
 from benchmarks import results, runs as run_files
@@ -60,17 +59,6 @@ class Args:
     """training recipe of the RMF methods (recipes.RECIPES); another than paper writes table1_lasa_<recipe>.json"""
     results: str = run_files.DEFAULT_RESULTS
     """folder of the result file table1_lasa.json (benchmarks/results.py)"""
-
-
-def recipe_of(args, method):
-    """The recipe that trains `method` under --recipe: None where it is the paper's (the paper table's run)."""
-    recipe = recipes.RECIPES[args.recipe]
-    head = method.removeprefix("rmfp-") if method.startswith("rmfp-") else None
-    return None if head is None or recipes.is_paper(recipe, head) else recipe
-
-
-def result_name(args):
-    return "table1_lasa" if args.recipe == "paper" else f"table1_lasa_{args.recipe.replace('-', '_')}"
 
 
 def default_epochs():
@@ -137,33 +125,24 @@ def record(args, argv, epochs, per_seed, runs, example, load, figure):
                 paper.append({"method": name, "nfe": nfe, "dtw": PAPER[method][i][0], "jerk": PAPER[method][i][1]})
     characters = f"{len(args.shapes)} character{'s' * (len(args.shapes) != 1)}"
     budget = run_files.budget_of(list(runs.values())) + f"; {characters}, one run each per method and seed"
-    recipe = [] if args.recipe == "paper" else [
-        f"--recipe {args.recipe}: " + ", ".join(f"{PAPER_NAMES.get(m, m)} " + (
-            "the paper's recipe (the paper table's runs)" if recipe_of(args, m) is None else
-            f"{args.recipe} at {epochs / recipes.step_cost(recipe_of(args, m)):.0f} epochs") for m in args.methods)]
+    recipe = run_files.Recipe(args.recipe)
     return run_files.record(
-        result_name(args), "lasa_table", argv, example, load, args.results, rows=rows, paper=paper,
+        recipe.result("table1_lasa"), "lasa_table", argv, example, load, args.results, rows=rows, paper=paper,
         metrics=[results.Metric("dtw", "DTW", ".3f"), results.Metric("jerk", "Jerk", ".0f")], seeds=args.seeds,
-        budget=budget, code=["envs/lasa.py"] + ["recipes.py"] * bool(recipe), figure=figure,
-        notes=recipe, extra={"shapes": list(args.shapes), "epochs": epochs})
+        budget=budget, code=["envs/lasa.py", *recipe.code()], figure=figure,
+        notes=recipe.notes(args.methods, epochs, PAPER_NAMES), extra={"shapes": list(args.shapes), "epochs": epochs})
 
 
 def main(argv=None):
     argv, args, extra = run_files.parse(Args, argv, __doc__)
-    if args.recipe not in recipes.RECIPES:
-        raise ValueError(f"--recipe must be one of {', '.join(recipes.RECIPES)}, got {args.recipe!r}")
+    recipe = run_files.Recipe(args.recipe)
     epochs = args.epochs or (max(1, default_epochs() // 6) if args.quick else default_epochs())
     out = ROOT / args.out
     jobs = [(m, s, seed) for seed in args.seeds for s in args.shapes for m in args.methods]
 
     def options(m, s, seed):
-        recipe = recipe_of(args, m)
-        if recipe is None:
-            return (out / f"{s}-{m}-seed{seed}", ["--task", "lasa", "--method", m, "--data", s, "--seed", seed, *extra],
-                    run_files.eval_options(NFES), epochs)
-        return (out / f"{s}-{m}-{recipe.name}-seed{seed}", ["--task", "lasa", "--method", m, "--data", s,
-                "--recipe", recipe.name, "--seed", seed, *extra], run_files.eval_options(NFES),
-                max(1, round(epochs / recipes.step_cost(recipe))))
+        name, train, run_epochs = recipe.run(f"{s}-{m}", m, ["--task", "lasa", "--method", m, "--data", s], epochs)
+        return out / f"{name}-seed{seed}", [*train, "--seed", seed, *extra], run_files.eval_options(NFES), run_epochs
 
     with results.LoadSampler() as load:
         start = time.time()
@@ -180,9 +159,9 @@ def main(argv=None):
                      for (m, s, seed), run in sorted(runs.items(), key=lambda kv: (kv[0][2], kv[0][1], kv[0][0]))}
         summary = {"epochs": epochs, **run_files.seed_keys(args.seeds, per_seed=per_seed), "nfe": NFES,
                    "table": table, "paper": PAPER, "runs": per_shape}
-        tail = "" if args.recipe == "paper" else f"_{args.recipe}"
+        tail = recipe.suffix()
         figure = run_files.write_summary(out / f"table{tail}.json", summary, out / f"nfe_sweep{tail}.png",
-                                         lambda path: plot(table, path), result_name(args), args.results)
+                                         lambda path: plot(table, path), recipe.result("table1_lasa"), args.results)
     example = run_files.example_commands(*options(*jobs[0]))
     path = record(args, argv, epochs, per_seed, runs, example, load, figure)
     print(f"written: {path}")

@@ -14,7 +14,8 @@ the first seed only.
 written), and prints that table with the standard error across episodes. Runs go to parallel processes of one
 torch thread each. Writes table.json to the output folder and the result file table2_pusht.json to --results
 (benchmarks/results.py). --quick trains each run for a fifth of the default budget; extra options after -- go to
-train.py.
+train.py. --recipe NAME trains the RMF methods under a recipe beyond the paper (recipes.py) into table2_pusht_NAME.json
+and table_NAME.json (benchmarks/runs.py's Recipe: a method it leaves at the paper's recipe is the paper table's run).
 """
 import dataclasses
 import json
@@ -68,6 +69,8 @@ class Args:
     of 50's), into the run's eval_<N>.json (0: no second evaluation)"""
     jobs: int = 0
     """parallel training processes (0: one per CPU core)"""
+    recipe: str = "paper"
+    """training recipe of the RMF methods (recipes.RECIPES); another than paper writes table2_pusht_<recipe>.json"""
     results: str = run_files.DEFAULT_RESULTS
     """folder of the result file table2_pusht.json (benchmarks/results.py)"""
 
@@ -155,15 +158,19 @@ def record(args, argv, epochs, runs, summaries, ceiling, example, load):
                         if len(args.seeds) > 1 else "."))
     if args.one_seed and len(args.seeds) > 1:
         notes.append(f"{', '.join(PAPER_NAMES.get(m, m) for m in args.one_seed)}: seed {args.seeds[0]} only.")
+    recipe = run_files.Recipe(args.recipe)
+    notes += recipe.notes(args.methods, epochs, PAPER_NAMES)
     return run_files.record(
-        "table2_pusht", "pusht_table", argv, example, load, args.results, rows=rows, paper=paper, metrics=metrics,
-        episodes=args.episodes, seeds=args.seeds, budget=budget, code=["envs/pusht.py", "envs/experts/pusht.py"],
+        recipe.result("table2_pusht"), "pusht_table", argv, example, load, args.results, rows=rows, paper=paper,
+        metrics=metrics, episodes=args.episodes, seeds=args.seeds, budget=budget,
+        code=["envs/pusht.py", "envs/experts/pusht.py", *recipe.code()],
         notes=notes, extra={"expert": ceiling, "episodes_extra": args.episodes_extra or None, "epochs": epochs,
                "human_demonstrations": human, "one_seed": list(args.one_seed) or None})
 
 
 def main(argv=None):
     argv, args, extra = run_files.parse(Args, argv, __doc__)
+    recipe = run_files.Recipe(args.recipe)
     epochs = args.epochs or (max(1, pusht.EPOCHS // 5) if args.quick else pusht.EPOCHS)
     args.data = args.data or (HUMAN_DATA if (ROOT / HUMAN_DATA).exists() else pusht.DEFAULT_DATA)
     data = ROOT / args.data
@@ -171,8 +178,9 @@ def main(argv=None):
     seeds_of, order = plan(args)
 
     def options(m, seed):
-        train = ["--task", "pusht", "--method", m, "--data", args.data, "--seed", seed, *extra]
-        return out / f"{m}-seed{seed}", train, run_files.eval_options(NFES, args.episodes), epochs
+        name, train, run_epochs = recipe.run(m, m, ["--task", "pusht", "--method", m, "--data", args.data], epochs)
+        return (out / f"{name}-seed{seed}", [*train, "--seed", seed, *extra],
+                run_files.eval_options(NFES, args.episodes), run_epochs)
 
     def label(m, seed):
         return m if seed == args.seeds[0] else f"{m}-seed{seed}"
@@ -213,12 +221,13 @@ def main(argv=None):
                   "across episodes, paper's in brackets:\n" + format_table(table_extra, None, errors_extra))
             second = {"extra": {"episodes": args.episodes_extra, "table": table_extra, "se": errors_extra,
                                 **({"table_seeds": per_seed_extra} if len(args.seeds) > 1 else {})}}
-        (out / "table.json").write_text(json.dumps({"data": args.data, "epochs": epochs,
+        summary = out / f"table{recipe.suffix()}.json"
+        summary.write_text(json.dumps({"data": args.data, "epochs": epochs,
                                                     **run_files.seed_keys(args.seeds, table_seeds=per_seed),
                                                     "episodes": args.episodes, "nfe": NFES, "table": table,
                                                     "paper": PAPER, "expert": ceiling, "steps": steps, "times": times,
                                                     **second}, indent=2))
-        print(f"written: {out / 'table.json'}")
+        print(f"written: {summary}")
     example = run_files.example_commands(*options(*order[0]))
     path = record(args, argv, epochs, runs, summaries, ceiling, example, load)
     print(f"written: {path}")

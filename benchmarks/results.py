@@ -69,6 +69,8 @@ can | Robomimic Can (not in the paper: the pipeline learns) | python -m benchmar
 lasa_recipes | Beyond the paper: one step sooner, the training recipes on LASA | python -m benchmarks.lasa_recipes
 table1_lasa_fast | Beyond the paper: one step sooner, Table I under --recipe fast | python -m benchmarks.lasa_table \
 --methods rmfp-v --recipe fast
+table2_pusht_fast | Beyond the paper: one step sooner, Table II under --recipe fast | python -m benchmarks.pusht_table \
+--methods rmfp-v --recipe fast --seeds 0 1 2 --episodes-extra 500
 consistency | Beyond the paper: one step sooner, the one jump against K jumps | python -m benchmarks.consistency \
 --runs runs/lasa_recipes/WShape-rmfp-x1-paper-seed0
 latency | Speed: one chunk's latency | python -m benchmarks.latency
@@ -380,6 +382,17 @@ def section(name, data, root=None):
     return "\n".join(lines).rstrip() + "\n"
 
 
+# the paper's tables not measured at its protocol here: the section that stands in for each, and why
+STAND_INS = {
+    "table4_toolhang": ("toolhang_budget", "the paper's budget costs about 54 CPU hours here (its steps and 800 "
+                        "rollouts at the costs measured in `git show ae17340:RESULTS.md`), and the one-step issue's "
+                        "Tool Hang runs under both recipes, which will write it, are not made yet"),
+    "table5_transport": ("transport_budget", "the paper's policies see cameras, whose budget costs about 1,470 CPU "
+                         "hours here (software rendering of four cameras and the image encoder's steps, measured in "
+                         "`git show ae17340:RESULTS.md`); ours see the state"),
+}
+
+
 def render(results=RESULTS, root=None):
     """The text of RESULTS.md from the result files."""
     files = {p.stem: json.loads(p.read_text()) for p in sorted(pathlib.Path(results).glob("*.json"))}
@@ -391,6 +404,10 @@ def render(results=RESULTS, root=None):
              "runs were trained at; one whose measured behaviour has moved since (its behaviour probes, "
              "benchmarks/probe.py) is marked stale. Earlier, hand-written versions of this page are in git's "
              "history.", ""]
+    parts += [f"{SECTIONS[n][0]} is not measured at the paper's protocol: {STAND_INS[n][1]}; the section "
+              f"\"{SECTIONS[STAND_INS[n][0]][0]}\" stands in for it (`{SECTIONS[n][1]}` writes it)." + "\n"
+              for n in missing if n in STAND_INS and STAND_INS[n][0] in files]
+    missing = [n for n in missing if n not in STAND_INS or STAND_INS[n][0] not in files]
     if missing:
         parts += ["Not measured at this code yet: " + "; ".join(f"{SECTIONS[n][0]} (`{SECTIONS[n][1]}`)"
                                                                for n in missing) + ".", ""]

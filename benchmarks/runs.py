@@ -22,7 +22,7 @@ files: command_line (the exact command that ran), example_commands (a run's trai
 them), seeded_row (a row's mean over seeds beside the per-seed values), budget_of (the training budget in a
 sentence, from the runs' eval JSON), publish_figure (the figure where the result file names it), key_of (a metric
 key from a name such as a task stage's), OWN_SCHEDULE and full_budget_note (what a budget curve's budget and notes
-add).
+add). A table's --recipe (recipes.py): Recipe (the check, a method's run under it, the result file's name and note).
 """
 import concurrent.futures
 import json
@@ -115,6 +115,56 @@ def run_jobs(work, jobs, parallel, name=str, verb="done", start=None):
             done[futures[future]] = future.result()
             print(f"[{i}/{len(futures)}] {name(futures[future])} {verb} ({time.time() - start:.0f} s)", flush=True)
     return done
+
+
+class Recipe:
+    """A table script's --recipe NAME: its RMF methods trained under a recipe beyond the paper (recipes.RECIPES) at
+    the paper's compute (the epochs divided by the recipe's step cost), into <table>_<NAME>.json; a method that the
+    recipe leaves at the paper's recipe (the baselines, a head it does not change) is the paper table's run itself,
+    in the same folder."""
+
+    def __init__(self, name):
+        import recipes
+
+        if name not in recipes.RECIPES:
+            raise ValueError(f"--recipe must be one of {', '.join(recipes.RECIPES)}, got {name!r}")
+        self.name, self.recipe, self.step_cost = name, recipes.RECIPES[name], recipes.step_cost
+
+    def of(self, method):
+        """The recipe that trains `method`: None where it is the paper's."""
+        import recipes
+
+        head = method.removeprefix("rmfp-") if method.startswith("rmfp-") else None
+        return None if head is None or recipes.is_paper(self.recipe, head) else self.recipe
+
+    def run(self, name, method, train_options, epochs):
+        """(run name, train.py options, epochs) of `method`'s run `name`: as given where the recipe is the paper's;
+        else name-<recipe>, --recipe added, the epochs divided by its step cost."""
+        recipe = self.of(method)
+        if recipe is None:
+            return name, list(train_options), epochs
+        return (f"{name}-{recipe.name}", [*train_options, "--recipe", recipe.name],
+                max(1, round(epochs / self.step_cost(recipe))))
+
+    def result(self, name):
+        """The result file's name: the table's own under the paper's recipe, <name>_<recipe> otherwise."""
+        return name if self.name == "paper" else f"{name}_{self.name.replace('-', '_')}"
+
+    def suffix(self):
+        """What the table's summary files add to their names: nothing under the paper's recipe."""
+        return "" if self.name == "paper" else f"_{self.name}"
+
+    def notes(self, methods, epochs, names):
+        """The result file's sentence on the recipe of each method ([] under the paper's)."""
+        if self.name == "paper":
+            return []
+        return [f"--recipe {self.name}: " + ", ".join(
+            f"{names.get(m, m)} " + ("the paper's recipe (the paper table's runs)" if self.of(m) is None else
+                                     f"{self.name} at {epochs / self.step_cost(self.of(m)):.0f} epochs")
+            for m in methods)]
+
+    def code(self):
+        return [] if self.name == "paper" else ["recipes.py"]
 
 
 def eval_options(nfe, episodes=None, horizon=0):

@@ -210,3 +210,18 @@ def test_fast_is_the_ema_target_on_the_velocity_head_and_the_papers_on_the_endpo
         theirs, _ = recipes.recipe_loss(recipes.RECIPES[same_as], method, net, a0, a1, None, d, 0.5, ema=teacher)
         assert torch.equal(mine, theirs)
     assert recipes.is_paper(fast, "x1") and not recipes.is_paper(fast, "v") and not recipes.is_paper(fast)
+
+
+def test_a_tables_recipe_runs_the_methods_it_changes_at_the_papers_compute_and_shares_the_others_runs():
+    from benchmarks.runs import Recipe
+
+    base = ["--task", "lasa", "--method", "rmfp-v", "--data", "WShape"]
+    fast = Recipe("fast")
+    assert fast.run("WShape-rmfp-v", "rmfp-v", base, 100) == ("WShape-rmfp-v-fast", [*base, "--recipe", "fast"], 100)
+    for method in ("rmfp-x1", "rfmp", "rdp-eps"):  # the paper's recipe on these: the paper table's run
+        assert fast.run(f"WShape-{method}", method, base, 100) == (f"WShape-{method}", base, 100)
+    assert Recipe("legs4").run("m", "rmfp-x1", [], 100) == ("m-legs4", ["--recipe", "legs4"], 80)  # step cost 10/8
+    assert fast.result("table1_lasa") == "table1_lasa_fast" and Recipe("paper").result("table1_lasa") == "table1_lasa"
+    assert Recipe("paper").notes(["rmfp-v"], 100, {}) == [] and Recipe("paper").code() == []
+    with pytest.raises(ValueError, match="--recipe must be one of"):
+        Recipe("fastest")

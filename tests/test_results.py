@@ -136,3 +136,15 @@ def test_runs_at_several_commits_are_each_named_with_their_count_and_the_wall_ti
     data = {"commit": "c" * 40, **facts}
     assert results._commits(data) == (f"trained at `{'a' * 40}` (2 runs), `{'b' * 40}` (1 run) and a commit its run "
                                       f"folders do not name (1 run); recorded at `{'c' * 40}`")
+
+
+def test_a_paper_table_not_measured_at_its_protocol_names_the_section_that_stands_in_and_why(tmp_path, monkeypatch):
+    path, code = written(tmp_path, monkeypatch)
+    page = results.render(tmp_path / "results", code)
+    assert "Table IV: Robomimic Tool Hang (`" in page.split("Not measured at this code yet:")[1]  # no stand-in yet
+    path.rename(path.with_name("toolhang_budget.json"))
+    page = results.render(tmp_path / "results", code)
+    assert ("Table IV: Robomimic Tool Hang is not measured at the paper's protocol: the paper's budget costs about 54 "
+            "CPU hours here" in page)
+    assert 'the section "Tool Hang against the training budget" stands in for it' in page
+    assert "Table IV: Robomimic Tool Hang (`" not in page and "Table V: Robomimic Transport (`" in page
