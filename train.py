@@ -330,8 +330,9 @@ def main(argv=None, on_step=None):
     # the loop: one step of Algorithm 1 per batch, then the EMA of the weights
     last = total_steps if args.max_steps is None else min(total_steps, args.max_steps)
     # the training curves' diagnostics (never the bar): the recipe's state, and every 10 rows the flow map's jump gap
-    # on a fixed batch, the EMA's one jump against its 16 jumps (benchmarks/consistency.py), its own random stream
-    fixed = torch.linspace(0, n_windows - 1, min(64, n_windows)).long()
+    # on a fixed batch of 16 windows, the EMA's one jump against its 16 jumps (benchmarks/consistency.py measures it on
+    # more), its own random stream; 17 NFEs of 16 chunks, a small share of a short run's time
+    fixed = torch.linspace(0, n_windows - 1, min(16, n_windows)).long()
     gap_a0 = method.initial_point(prior, (len(fixed), horizon), torch.Generator().manual_seed(args.seed)).to(device)
 
     def diagnostics(step):

@@ -14,7 +14,9 @@ of subtasks completed and the expert's own success rate on the same episodes as 
 gives the mean over them. Writes table.json and nfe_sweep.png (success and subtasks against NFE, the paper's dashed)
 to the output folder, and the result file table3_kitchen.json to --results (benchmarks/results.py: the success rate
 and p1..p4, the share of episodes with at least 1..4 subtasks done; the figure to docs/figures/table3_kitchen.png,
-or beside the result file when --results is another folder).
+or beside the result file when --results is another folder). --recipe NAME trains the RMF runs under a recipe beyond
+the paper (recipes.py) into table3_kitchen_NAME.json and table_NAME.json (benchmarks/runs.py's Recipe: a method it
+leaves at the paper's recipe is the paper table's run).
 """
 import dataclasses
 import math
@@ -72,6 +74,8 @@ class Args:
     """parallel training processes"""
     results: str = run_files.DEFAULT_RESULTS
     """folder of the result file table3_kitchen.json (benchmarks/results.py)"""
+    recipe: str = "paper"
+    """training recipe of the RMF methods (recipes.RECIPES); another than paper writes table3_kitchen_<recipe>.json"""
 
 
 def label(method, prior):
@@ -161,15 +165,19 @@ def record(args, argv, order, results, ceiling, example, load, figure):
     notes.append("pk: the share (%) of the episodes with at least k subtasks done; success: at least "
                  "{success_subtasks} (p{success_subtasks}).")
     budget = run_files.budget_of([results[key] for key in results], data=args.data)
+    recipe = run_files.Recipe(args.recipe)
+    notes += recipe.notes(args.methods, args.epochs or kitchen.EPOCHS, PAPER_NAMES)
     return run_files.record(
-        "table3_kitchen", "kitchen_table", argv, example, load, args.results, rows=rows, paper=paper,
+        recipe.result("table3_kitchen"), "kitchen_table", argv, example, load, args.results, rows=rows, paper=paper,
         metrics=metrics, episodes=args.episodes, seeds=args.seeds, budget=budget,
-        code=["envs/kitchen.py", "envs/kitchen_data.py", "envs/kitchen_control.py", "envs/experts/kitchen.py"],
+        code=["envs/kitchen.py", "envs/kitchen_data.py", "envs/kitchen_control.py", "envs/experts/kitchen.py",
+              *recipe.code()],
         figure=figure, notes=notes, extra={"expert": expert, "success_subtasks": kitchen.SUCCESS_SUBTASKS})
 
 
 def main(argv=None):
     argv, args, extra = run_files.parse(Args, argv, __doc__)
+    recipe = run_files.Recipe(args.recipe)
     epochs = args.epochs or kitchen.EPOCHS
     data = ROOT / args.data
     out = ROOT / args.out
@@ -178,8 +186,10 @@ def main(argv=None):
     several = len(args.seeds) > 1
 
     def options(m, p, seed):
-        train = ["--task", "kitchen", "--method", m, "--prior", p, "--data", args.data, "--seed", seed, *extra]
-        return out / f"{label(m, p)}-seed{seed}", train, run_files.eval_options(args.nfe, args.episodes), epochs
+        name, train, run_epochs = recipe.run(label(m, p), m, ["--task", "kitchen", "--method", m, "--prior", p,
+                                                              "--data", args.data], epochs)
+        return (out / f"{name}-seed{seed}", [*train, "--seed", seed, *extra],
+                run_files.eval_options(args.nfe, args.episodes), run_epochs)
 
     def named(run, seed):  # table.json's times: a run by its label, its other seeds' runs by label and seed
         return run if seed == args.seeds[0] else f"{run}-seed{seed}"
@@ -214,9 +224,10 @@ def main(argv=None):
         summary = {"epochs": epochs, **run_files.seed_keys(args.seeds, table_seeds=per_seed),
                    "episodes": args.episodes, "nfe": args.nfe, "table": table, "subtasks": subtasks, "paper": PAPER,
                    "expert": ceiling, "steps": steps, "times": times}
-        figure = run_files.write_summary(out / "table.json", summary, out / "nfe_sweep.png",
+        figure = run_files.write_summary(out / f"table{recipe.suffix()}.json", summary,
+                                         out / f"nfe_sweep{recipe.suffix()}.png",
                                          lambda path: plot(table, subtasks, args.nfe, ceiling, path),
-                                         "table3_kitchen", args.results)
+                                         recipe.result("table3_kitchen"), args.results)
     example = run_files.example_commands(*options(*jobs[0]))
     path = record(args, argv, order, results, ceiling, example, load, figure)
     print(f"written: {path}")

@@ -361,7 +361,9 @@ def test_the_curves_have_a_row_every_log_every_steps_with_the_loss_terms_the_bar
               "--out", str(tmp_path)).stderr
     rows = curves.read(tmp_path / curves.FILE)
     assert [r["step"] for r in rows] == [3, 6, 7]  # and the last step's
-    assert curves.columns_of(tmp_path / curves.FILE) == ["step", "seconds", "lr", "anchor", "semi"]
+    # jump_gap16 (recipes.jump_gap, the flow map's one jump against 16 on a fixed batch): every 10 rows and the last
+    assert curves.columns_of(tmp_path / curves.FILE) == ["step", "seconds", "lr", "anchor", "semi", "jump_gap16"]
+    assert 0 < rows[-1]["jump_gap16"] < 10
     final = [segment for segment in re.split(r"[\r\n]", err) if "7/7 [" in segment][-1]  # the bar's last line
     assert dict(re.findall(r"(\w+)=([-\d.]+)", final)) == {k: f"{rows[-1][k]:.4f}" for k in ("anchor", "semi")}
     # the rate each step used: 3e-3 times the schedule's factor at the step before (LambdaLR counts from 0);
@@ -409,7 +411,7 @@ def test_tensorboard_gets_the_curves_and_a_resumed_run_hides_the_steps_it_trains
     run("train.py", *args, "--out", str(tmp_path), "--resume")
     events = EventAccumulator(str(tmp_path / "tensorboard"))
     events.Reload()
-    assert sorted(events.Tags()["scalars"]) == ["anchor", "lr", "semi"]
+    assert sorted(events.Tags()["scalars"]) == ["anchor", "jump_gap16", "lr", "semi"]
     rows = curves.read(tmp_path / curves.FILE)
     for tag in ("anchor", "lr", "semi"):
         logged = [(e.step, e.value) for e in events.Scalars(tag)]
