@@ -166,7 +166,7 @@ def record(args, argv, order, results, ceiling, example, load, figure):
                  "{success_subtasks} (p{success_subtasks}).")
     budget = run_files.budget_of([results[key] for key in results], data=args.data)
     recipe = run_files.Recipe(args.recipe)
-    notes += recipe.notes(args.methods, args.epochs or kitchen.EPOCHS, PAPER_NAMES)
+    notes += recipe.notes(args.methods, args.epochs or kitchen.EPOCHS, PAPER_NAMES, "table3_kitchen", args.results)
     return run_files.record(
         recipe.result("table3_kitchen"), "kitchen_table", argv, example, load, args.results, rows=rows, paper=paper,
         metrics=metrics, episodes=args.episodes, seeds=args.seeds, budget=budget,

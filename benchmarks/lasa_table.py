@@ -130,7 +130,8 @@ def record(args, argv, epochs, per_seed, runs, example, load, figure):
         recipe.result("table1_lasa"), "lasa_table", argv, example, load, args.results, rows=rows, paper=paper,
         metrics=[results.Metric("dtw", "DTW", ".3f"), results.Metric("jerk", "Jerk", ".0f")], seeds=args.seeds,
         budget=budget, code=["envs/lasa.py", *recipe.code()], figure=figure,
-        notes=recipe.notes(args.methods, epochs, PAPER_NAMES), extra={"shapes": list(args.shapes), "epochs": epochs})
+        notes=recipe.notes(args.methods, epochs, PAPER_NAMES, "table1_lasa", args.results),
+        extra={"shapes": list(args.shapes), "epochs": epochs})
 
 
 def main(argv=None):

@@ -154,17 +154,38 @@ class Recipe:
         """What the table's summary files add to their names: nothing under the paper's recipe."""
         return "" if self.name == "paper" else f"_{self.name}"
 
-    def notes(self, methods, epochs, names):
-        """The result file's sentence on the recipe of each method ([] under the paper's)."""
+    def notes(self, methods, epochs, names, table=None, results=DEFAULT_RESULTS):
+        """The result file's sentences on the recipe of each method ([] under the paper's) and, where the paper
+        table's result file `table` is in the folder `results`, its rows of the same methods under the paper's
+        recipe (its first metric), to read beside."""
         if self.name == "paper":
             return []
-        return [f"--recipe {self.name}: " + ", ".join(
+        notes = [f"--recipe {self.name}: " + ", ".join(
             f"{names.get(m, m)} " + ("the paper's recipe (the paper table's runs)" if self.of(m) is None else
                                      f"{self.name} at {epochs / self.step_cost(self.of(m)):.0f} epochs")
             for m in methods)]
+        path = results_folder(results) / f"{table}.json"
+        if table is not None and path.exists():
+            paper = json.loads(path.read_text())
+            metric = paper["metrics"][0]
+            rows = {names.get(m, m): [r for r in paper["rows"] if r["method"] == names.get(m, m)] for m in methods
+                    if self.of(m) is not None}
+            notes.append(f"The same methods under the paper's recipe ({table}.json, trained at "
+                         f"{_commits(paper)}, seeds {', '.join(map(str, paper['seeds']))}): " + "; ".join(
+                             f"{name} {metric['label']} " + ", ".join(format(r[metric['key']], metric['format'])
+                                                                     for r in found)
+                             + " at NFE " + ", ".join(str(r["nfe"]) for r in found)
+                             for name, found in rows.items() if found) + ".")
+        return notes
 
     def code(self):
         return [] if self.name == "paper" else ["recipes.py"]
+
+
+def _commits(data):
+    """The short commits a result file's runs were trained at (its own commit where it does not say)."""
+    commits = [t["commit"] for t in data.get("trained_at") or [] if t.get("commit")] or [data["commit"]]
+    return ", ".join(c[:7] for c in commits)
 
 
 def eval_options(nfe, episodes=None, horizon=0):

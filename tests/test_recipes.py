@@ -225,3 +225,20 @@ def test_a_tables_recipe_runs_the_methods_it_changes_at_the_papers_compute_and_s
     assert Recipe("paper").notes(["rmfp-v"], 100, {}) == [] and Recipe("paper").code() == []
     with pytest.raises(ValueError, match="--recipe must be one of"):
         Recipe("fastest")
+
+
+def test_a_recipes_table_notes_the_paper_recipes_rows_of_the_same_methods(tmp_path):
+    import json
+    from benchmarks.runs import Recipe
+
+    paper = {"commit": "a" * 40, "trained_at": [{"commit": "b" * 40}], "seeds": [0],
+             "metrics": [{"key": "dtw", "label": "DTW", "format": ".3f"}],
+             "rows": [{"method": "RMF-v", "nfe": 1, "dtw": 0.1037}, {"method": "RMF-v", "nfe": 10, "dtw": 0.077},
+                      {"method": "RMF-x1", "nfe": 1, "dtw": 0.036}]}
+    (tmp_path / "table1_lasa.json").write_text(json.dumps(paper))
+    notes = Recipe("fast").notes(["rmfp-v", "rmfp-x1"], 100, {"rmfp-v": "RMF-v", "rmfp-x1": "RMF-x1"}, "table1_lasa",
+                                 str(tmp_path))
+    assert notes == ["--recipe fast: RMF-v fast at 100 epochs, RMF-x1 the paper's recipe (the paper table's runs)",
+                     "The same methods under the paper's recipe (table1_lasa.json, trained at bbbbbbb, seeds 0): "
+                     "RMF-v DTW 0.104, 0.077 at NFE 1, 10."]  # x1 is the paper's run itself: not repeated
+    assert Recipe("fast").notes(["rmfp-v"], 100, {}, "table9", str(tmp_path)) == ["--recipe fast: rmfp-v fast at 100 epochs"]
