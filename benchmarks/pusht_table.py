@@ -159,7 +159,8 @@ def record(args, argv, epochs, runs, summaries, ceiling, example, load):
     if args.one_seed and len(args.seeds) > 1:
         notes.append(f"{', '.join(PAPER_NAMES.get(m, m) for m in args.one_seed)}: seed {args.seeds[0]} only.")
     recipe = run_files.Recipe(args.recipe)
-    notes += recipe.notes(args.methods, epochs, PAPER_NAMES, "table2_pusht", args.results)
+    notes += recipe.notes(args.methods, epochs, PAPER_NAMES, "table2_pusht", args.results,
+                          keys=["coverage", *([f"coverage_{args.episodes_extra}"] if extra is not None else [])])
     return run_files.record(
         recipe.result("table2_pusht"), "pusht_table", argv, example, load, args.results, rows=rows, paper=paper,
         metrics=metrics, episodes=args.episodes, seeds=args.seeds, budget=budget,

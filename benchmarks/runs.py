@@ -154,10 +154,10 @@ class Recipe:
         """What the table's summary files add to their names: nothing under the paper's recipe."""
         return "" if self.name == "paper" else f"_{self.name}"
 
-    def notes(self, methods, epochs, names, table=None, results=DEFAULT_RESULTS):
+    def notes(self, methods, epochs, names, table=None, results=DEFAULT_RESULTS, keys=None):
         """The result file's sentences on the recipe of each method ([] under the paper's) and, where the paper
         table's result file `table` is in the folder `results`, its rows of the same methods under the paper's
-        recipe (its first metric), to read beside."""
+        recipe (its metrics of `keys`, default its first), to read beside."""
         if self.name == "paper":
             return []
         notes = [f"--recipe {self.name}: " + ", ".join(
@@ -167,7 +167,7 @@ class Recipe:
         path = results_folder(results) / f"{table}.json"
         if table is not None and path.exists():
             paper = json.loads(path.read_text())
-            metric = paper["metrics"][0]
+            metrics = [m for m in paper["metrics"] if m["key"] in keys] if keys else paper["metrics"][:1]
             rows = {names.get(m, m): [r for r in paper["rows"] if r["method"] == names.get(m, m)] for m in methods
                     if self.of(m) is not None}
             notes.append(f"The same methods under the paper's recipe ({table}.json, trained at "
@@ -175,7 +175,7 @@ class Recipe:
                              f"{name} {metric['label']} " + ", ".join(format(r[metric['key']], metric['format'])
                                                                      for r in found)
                              + " at NFE " + ", ".join(str(r["nfe"]) for r in found)
-                             for name, found in rows.items() if found) + ".")
+                             for name, found in rows.items() if found for metric in metrics) + ".")
         return notes
 
     def code(self):
