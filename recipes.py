@@ -66,7 +66,8 @@ RECIPES = {recipe.name: recipe for recipe in (
     Recipe("semi-ramp", semi_ramp=0.3),
     Recipe("warm-start", warm_start=0.2),
     # what the LASA screening recommends (RESULTS.md, "Beyond the paper"): the EMA target on the velocity head,
-    # whose one jump and field it improved; the paper's on the endpoint head, which no recipe tried improved
+    # whose one jump and field it improved on LASA (on Push-T it improves the field and costs the one jump); the
+    # paper's on the endpoint head, which no recipe tried improved
     Recipe("fast", target="ema", heads=("v",)),
 )}
 
