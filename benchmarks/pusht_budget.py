@@ -1,7 +1,7 @@
 """Spherical Push-T against the training budget: where more compute takes each method (Table II's protocol).
 
     python -m benchmarks.pusht_budget [--methods rmfp-v rfmp] [--epochs 5 20 30] [--seeds 0] [--jobs 2]
-                                      [--out runs/pusht_budget] [--results results]
+                                      [--recipe paper] [--out runs/pusht_budget] [--results results]
 
 Trains each method at each budget (epochs of the training windows, each run with its own warm-up and cosine decay;
 a run shorter than four warm-ups, 2000 steps at train.py's 500, warms up over a quarter of its steps; train.py,
@@ -12,7 +12,9 @@ NFE 1, 2, 5 and 10, prints coverage against training steps with the wall times, 
 equal to the one of the Table II runs in --table reuses those runs (same folder, same evaluation), so the
 curve's last point is Table II's entry. Writes budget.json and budget.png to the output folder, and the result
 file pusht_budget.json to --results (benchmarks/results.py; the figure to docs/figures/pusht_budget.png, or beside
-the result file when --results is another folder); options after -- go to train.py.
+the result file when --results is another folder); options after -- go to train.py. --recipe NAME trains the RMF
+methods under a recipe beyond the paper (recipes.py) into pusht_budget_NAME.json and budget_NAME.json
+(benchmarks/runs.py's Recipe: a method it leaves at the paper's recipe is the paper curve's run).
 """
 import dataclasses
 import os
@@ -47,13 +49,17 @@ class Args:
     """parallel training processes"""
     results: str = run_files.DEFAULT_RESULTS
     """folder of the result file pusht_budget.json (benchmarks/results.py)"""
+    recipe: str = "paper"
+    """training recipe of the RMF methods (recipes.RECIPES); another than paper writes pusht_budget_<recipe>.json"""
 
 
-def draw(results, path, episodes=50):
+def draw(results, path, episodes=50, recipe="paper"):
     """Coverage at NFE 1 and at NFE 10 against training steps, one line per method, the paper's entry dashed."""
     run_files.draw_budget(path, {PAPER_NAMES.get(m, m): runs for m, runs in results.items()}, "coverage",
                           {PAPER_NAMES.get(m, m): PAPER[m] for m in results if m in PAPER}, "coverage score (%)",
-                          f"Spherical Push-T, {episodes} episodes per point; dashed: the paper's Table II")
+                          f"Spherical Push-T, {episodes} episodes per point"
+                          + ("" if recipe == "paper" else f", RMF under --recipe {recipe}")
+                          + "; dashed: the paper's Table II")
 
 
 def record(args, argv, data, results, per_seed_of, scores, example, load, figure):
@@ -71,27 +77,30 @@ def record(args, argv, data, results, per_seed_of, scores, example, load, figure
                                                     coverage=[c[i] for c in per_seed_of[method, r["epochs"]]]),
                              "steps": r["steps"], "epochs": r["epochs"]})
     full = {PAPER_NAMES.get(m, m): PAPER[m] for m in args.methods if m in PAPER}
-    notes = run_files.full_budget_note("Table II", NFES, full)
+    recipe = run_files.Recipe(args.recipe)
+    notes = run_files.full_budget_note("Table II", NFES, full) + recipe.notes(args.methods, args.epochs, PAPER_NAMES)
     budget = run_files.budget_of(scores, data=data, per="") + run_files.OWN_SCHEDULE
     return run_files.record(
-        "pusht_budget", "pusht_budget", argv, example, load, args.results, rows=rows, episodes=args.episodes,
+        recipe.result("pusht_budget"), "pusht_budget", argv, example, load, args.results, rows=rows,
+        episodes=args.episodes,
         metrics=[result_files.Metric("coverage", "coverage %", ".1f")], seeds=args.seeds, budget=budget,
         code=["envs/pusht.py", *([] if data.endswith(".zarr") else ["envs/experts/pusht.py"]),  # the expert's data
-              "benchmarks/pusht_table.py"], figure=figure, notes=notes, extra={"paper_full_budget": full})
+              "benchmarks/pusht_table.py", *recipe.code()], figure=figure, notes=notes,
+        extra={"paper_full_budget": full})
 
 
 def main(argv=None):
     argv, args, extra = run_files.parse(Args, argv, __doc__)
     data = args.data or (HUMAN_DATA if (ROOT / HUMAN_DATA).exists() else pusht.DEFAULT_DATA)
-    out = ROOT / args.out
+    out, recipe = ROOT / args.out, run_files.Recipe(args.recipe)
     jobs = {}
     for method in args.methods:
         for epochs in args.epochs:
             for seed in args.seeds:
-                folder = run_files.shared_folder(out, method, epochs, seed, table=ROOT / args.table)
-                jobs[(method, epochs, seed)] = (folder, ["--task", "pusht", "--method", method, "--data", data,
-                                                         "--seed", seed, *extra],
-                                                run_files.eval_options(NFES, args.episodes), epochs)
+                name, train, run_epochs = recipe.run(method, method, ["--task", "pusht", "--method", method, "--data",
+                                                                      data, "--seed", seed, *extra], epochs)
+                folder = run_files.shared_folder(out, name, epochs, seed, table=ROOT / args.table)
+                jobs[(method, epochs, seed)] = (folder, train, run_files.eval_options(NFES, args.episodes), run_epochs)
     order = sorted(jobs, key=lambda job: -job[1])  # the longest runs first
     several = len(args.seeds) > 1
     with result_files.LoadSampler() as load:
@@ -124,8 +133,9 @@ def main(argv=None):
         print("\n".join(lines))
         summary = {"data": data, **run_files.seed_keys(args.seeds), "episodes": args.episodes, "nfe": NFES,
                    "results": results, "paper": PAPER}
-        figure = run_files.write_summary(out / "budget.json", summary, out / "budget.png",
-                                         lambda path: draw(results, path, args.episodes), "pusht_budget", args.results)
+        figure = run_files.write_summary(
+            out / f"budget{recipe.suffix()}.json", summary, out / f"budget{recipe.suffix()}.png",
+            lambda path: draw(results, path, args.episodes, args.recipe), recipe.result("pusht_budget"), args.results)
     example = run_files.example_commands(*jobs[order[0]])
     path = record(args, argv, data, results, per_seed_of, [done[job][0] for job in order], example, load, figure)
     print(f"written: {path}")

@@ -155,14 +155,15 @@ class Recipe:
         return "" if self.name == "paper" else f"_{self.name}"
 
     def notes(self, methods, epochs, names, table=None, results=DEFAULT_RESULTS, keys=None):
-        """The result file's sentences on the recipe of each method ([] under the paper's) and, where the paper
-        table's result file `table` is in the folder `results`, its rows of the same methods under the paper's
-        recipe (its metrics of `keys`, default its first), to read beside."""
+        """The result file's sentences on the recipe of each method ([] under the paper's; `epochs` a number, or a
+        budget curve's list) and, where the paper table's result file `table` is in the folder `results`, its rows
+        of the same methods under the paper's recipe (its metrics of `keys`, default its first), to read beside."""
         if self.name == "paper":
             return []
         notes = [f"--recipe {self.name}: " + ", ".join(
             f"{names.get(m, m)} " + ("the paper's recipe (the paper table's runs)" if self.of(m) is None else
-                                     f"{self.name} at {epochs / self.step_cost(self.of(m)):.0f} epochs")
+                                     f"{self.name} at " + ", ".join(f"{e / self.step_cost(self.of(m)):.0f}" for e in (
+                                         epochs if isinstance(epochs, (list, tuple)) else [epochs])) + " epochs")
             for m in methods)]
         path = results_folder(results) / f"{table}.json"
         if table is not None and path.exists():

@@ -297,6 +297,18 @@ def test_pusht_table_and_budget_benchmarks_run_end_to_end(tmp_path, demos):
         (r["epochs"], nfe, c) for r in budget["results"]["rfmp"] for nfe, c in zip((1, 2, 5, 10), r["coverage"])]
     assert "67.9" in out  # the paper's RFM row beside
     assert (tmp_path / "budget" / "budget.png").read_bytes()[:4] == b"\x89PNG"
+    # under --recipe fast, RFM (which the recipe leaves at the paper's) is the paper curve's run, kept as it is; the
+    # curve goes to its own files, and the paper curve's stay as they were
+    paper_curve = (tmp_path / "results" / "pusht_budget.json").read_text()
+    out = run("-m", "benchmarks.pusht_budget", "--out", str(tmp_path / "budget"), "--table", str(tmp_path / "table"),
+              "--methods", "rfmp", "--epochs", "2", "--data", str(demos), "--episodes", "2", "--jobs", "1",
+              "--recipe", "fast", "--results", str(tmp_path / "results"), "--", *TINY, "--max-steps", "2").stdout
+    assert (tmp_path / "results" / "pusht_budget.json").read_text() == paper_curve
+    assert [p.name for p in (tmp_path / "budget").iterdir() if p.is_dir()] == ["rfmp-e2-seed0"]
+    fast = json.loads((tmp_path / "results" / "pusht_budget_fast.json").read_text())
+    assert [r["coverage"] for r in fast["rows"]] == [r["coverage"] for r in rows if r["epochs"] == 2]
+    assert any("RFM the paper's recipe" in note for note in fast["notes"])
+    assert (tmp_path / "budget" / "budget_fast.json").exists() and (tmp_path / "budget" / "budget.json").exists()
 
 
 def test_pusht_ablation_runs_its_arms_and_shares_table_runs(tmp_path, demos):
