@@ -1,6 +1,6 @@
 """Spherical Push-T against the training budget: where more compute takes each method (Table II's protocol).
 
-    python -m benchmarks.pusht_budget [--methods rmfp-v rfmp] [--epochs 5 20 30] [--seeds 0] [--jobs 2]
+    python -m benchmarks.pusht_budget [--methods rmfp-v rfmp] [--epochs 5 20 30 60] [--seeds 0] [--jobs 2]
                                       [--recipe paper] [--out runs/pusht_budget] [--results results]
 
 Trains each method at each budget (epochs of the training windows, each run with its own warm-up and cosine decay;
@@ -35,7 +35,7 @@ class Args:
     """folder of the runs, budget.json and budget.png"""
     methods: tuple[str, ...] = ("rmfp-v", "rfmp")
     """methods to train at each budget"""
-    epochs: tuple[int, ...] = (5, 20, 30)
+    epochs: tuple[int, ...] = (5, 20, 30, 60)
     """the budgets, in epochs of the training windows"""
     table: str = "runs/pusht_table"
     """the Table II folder whose runs are reused at its own budget (table.json's epochs)"""

@@ -28,6 +28,8 @@ table1_lasa_fast | Beyond the paper: one step sooner, Table I under --recipe fas
 --methods rmfp-v --recipe fast
 table2_pusht_fast | Beyond the paper: one step sooner, Table II under --recipe fast | python -m benchmarks.pusht_table \
 --methods rmfp-v --recipe fast --seeds 0 1 2 --episodes-extra 500
+pusht_budget_fast | Beyond the paper: one step sooner, Push-T against the training budget under --recipe fast | \
+python -m benchmarks.pusht_budget --methods rmfp-v --epochs 30 60 --recipe fast
 table3_kitchen_fast | Beyond the paper: one step sooner, Table III under --recipe fast | python -m \
 benchmarks.kitchen_table --methods rmfp-v --recipe fast
 consistency | Beyond the paper: one step sooner, the one jump against K jumps | python -m benchmarks.consistency \
