@@ -2,7 +2,8 @@
 and the same table on Lift and Can, which the paper does not report, as the check that the pipeline can learn.
 
     python -m benchmarks.robomimic_table --task transport|toolhang|lift|can [--episodes 50] [--demos N] [--jobs N]
-        [--seeds 0] [--out runs/<task>_table] [--results results] [-- extra train.py options]
+        [--seeds 0] [--nfe 1 2 5 10] [--recipe paper] [--out runs/<task>_table] [--results results]
+        [-- extra train.py options]
 
 Records the scripted expert's demonstrations if the dataset file is missing (python -m envs.experts.robomimic; --data
 takes robomimic's own hdf5 instead), trains dp, rfmp, rmfp-v and rmfp-x1 on them with train.py (seeded; finished
@@ -12,10 +13,14 @@ own recording as the ceiling. State observations (the paper's Transport row is f
 RESULTS.md). Below the table, the share of episodes that reached each stage of the task (envs/robomimic.py STAGES). Runs
 go to --jobs parallel processes of one torch thread each; --seeds trains every method once per seed, and the table
 gives the mean over them. Writes table.json to the output folder, and the result file (benchmarks/results.py:
-table4_toolhang.json, table5_transport.json, lift.json or can.json) to --results.
+table4_toolhang.json, table5_transport.json, lift.json or can.json) to --results. --nfe scores fewer NFEs (Tool
+Hang's 700-step episodes at NFE 1 and 10 only, say); --recipe NAME trains the RMF methods under a recipe beyond the
+paper (recipes.py) into <result>_NAME.json and table_NAME.json (benchmarks/runs.py's Recipe: a method it leaves at
+the paper's recipe is the paper table's run).
 """
 import dataclasses
 import json
+import math
 import pathlib
 import statistics
 import time
@@ -66,6 +71,10 @@ class Args:
     """parallel train-and-evaluate processes"""
     results: str = run_files.DEFAULT_RESULTS
     """folder of the result file (benchmarks/results.py)"""
+    nfe: tuple[int, ...] = NFES
+    """the NFEs each run is scored at"""
+    recipe: str = "paper"
+    """training recipe of the RMF methods (recipes.RECIPES); another than paper writes <result>_<recipe>.json"""
 
 
 def check_task(task):
@@ -89,42 +98,48 @@ def expert_ceiling(data):
         return 100.0 * int(attrs["expert_successes"]) / int(attrs["expert_episodes"])
 
 
-def format_table(task, table, ceiling):
+def paper_value(task, method, nfe):
+    """The paper's success rate of `method` at `nfe` (nan where it reports none)."""
+    values = PAPER.get(task, {}).get(method)
+    return values[NFES.index(nfe)] if values and nfe in NFES else float("nan")
+
+
+def format_table(task, table, ceiling, nfes=NFES):
     cell = "| {:>5} {:<7}"
-    lines = ["Method    " + "".join(f"| NFE {n:<10}" for n in NFES),
-             "          " + "".join(cell.format("ours", "(paper)") for _ in NFES)]
+    lines = ["Method    " + "".join(f"| NFE {n:<10}" for n in nfes),
+             "          " + "".join(cell.format("ours", "(paper)") for _ in nfes)]
     for method, row in table.items():
-        paper = PAPER.get(task, {}).get(method, [float("nan")] * len(NFES))
+        paper = [paper_value(task, method, n) for n in nfes]
         lines.append(f"{PAPER_NAMES.get(method, method):<10}" + "".join(
             cell.format(f"{c:.1f}", f"({p:.1f})" if p == p else "") for c, p in zip(row, paper)))  # nan: no paper value
     if ceiling is not None:
-        lines.append(f"{'Expert':<10}" + "".join(cell.format(f"{ceiling:.1f}", "") for _ in NFES))
+        lines.append(f"{'Expert':<10}" + "".join(cell.format(f"{ceiling:.1f}", "") for _ in nfes))
     return "\n".join(lines)
 
 
-def format_stages(table_stages):
-    """Per method and stage, the share (%) of episodes that reached it at NFE 1, 2, 5, 10 (runs evaluated before
-    stages were recorded have none)."""
+def format_stages(table_stages, nfes=NFES):
+    """Per method and stage, the share (%) of episodes that reached it at each NFE (runs evaluated before stages
+    were recorded have none)."""
     lines = [f"  {PAPER_NAMES.get(m, m):<8} {name + ':':<22}" + " ".join(f"{v:5.1f}" for v in row)
              for m, stages in table_stages.items() for name, row in stages.items()]
-    return "\n".join(["Stages reached (% of episodes) at NFE " + ", ".join(map(str, NFES)) + ":", *lines]) if lines else ""
+    head = "Stages reached (% of episodes) at NFE " + ", ".join(map(str, nfes)) + ":"
+    return "\n".join([head, *lines]) if lines else ""
 
 
 def record(args, argv, data, runs, ceiling, example, load):
     """results/<table>.json: a row per method and NFE, the success rate and the share of episodes that reached each
     of the task's stages (means over seeds)."""
-    paper_table = PAPER.get(args.task, {})
     rows, paper, stage_names = [], [], {}
     for method in args.methods:
         name = PAPER_NAMES.get(method, method)
-        for i, nfe in enumerate(NFES):
+        for i, nfe in enumerate(args.nfe):
             evaluations = [runs[method, seed]["results"][i] for seed in args.seeds]
             stages = {run_files.key_of(stage): [e.get("stages", {}).get(stage) for e in evaluations]
                       for stage in evaluations[0].get("stages", {})}
             stage_names.update({run_files.key_of(stage): stage for stage in evaluations[0].get("stages", {})})
             rows.append(run_files.seeded_row(name, nfe, success=[e["success"] for e in evaluations], **stages))
-            if method in paper_table:
-                paper.append({"method": name, "nfe": nfe, "success": paper_table[method][i]})
+            if not math.isnan(paper_value(args.task, method, nfe)):
+                paper.append({"method": name, "nfe": nfe, "success": paper_value(args.task, method, nfe)})
     metrics = [result_files.Metric("success", "success %", ".1f"),
                *(result_files.Metric(key, f"{stage} %", ".1f") for key, stage in stage_names.items())]
     horizon = args.horizon or robomimic.ROBOSUITE[args.task]["horizon"]
@@ -132,24 +147,28 @@ def record(args, argv, data, runs, ceiling, example, load):
               + f"; state observations; evaluation episodes of at most {horizon} steps")
     notes = (["The scripted expert succeeded in {expert_success:.0f}% of its recording's episodes."]
              if ceiling is not None else [])
+    recipe, name = run_files.Recipe(args.recipe), RESULT_NAME.get(args.task, args.task)
+    notes += recipe.notes(args.methods, args.epochs or robomimic.EPOCHS, PAPER_NAMES, name, args.results)
     return run_files.record(
-        RESULT_NAME.get(args.task, args.task), "robomimic_table", argv, example, load, args.results, rows=rows,
+        recipe.result(name), "robomimic_table", argv, example, load, args.results, rows=rows,
         paper=paper, metrics=metrics, episodes=args.episodes, seeds=args.seeds, budget=budget,
-        code=["envs/robomimic.py", *(EXPERT_CODE if ceiling is not None else [])], notes=notes,
+        code=["envs/robomimic.py", *(EXPERT_CODE if ceiling is not None else []), *recipe.code()], notes=notes,
         extra={"task": args.task, "expert_success": ceiling, "horizon": horizon})
 
 
 def main(argv=None):
     argv, args, extra = run_files.parse(Args, argv, __doc__)
     data, out = task_paths(args, "table")
-    epochs = args.epochs or robomimic.EPOCHS
+    epochs, recipe = args.epochs or robomimic.EPOCHS, run_files.Recipe(args.recipe)
     order = [(m, seed) for seed in args.seeds
              for m in sorted(args.methods, key=lambda m: not m.startswith("rmfp"))]  # the slowest runs first
     several = len(args.seeds) > 1
 
     def options(m, seed):
-        return (out / f"{m}-seed{seed}", ["--task", args.task, "--method", m, "--data", data, "--seed", seed, *extra],
-                run_files.eval_options(NFES, args.episodes, args.horizon), epochs)
+        name, train, run_epochs = recipe.run(m, m, ["--task", args.task, "--method", m, "--data", data, "--seed",
+                                                    seed, *extra], epochs)
+        return (out / f"{name}-seed{seed}", train, run_files.eval_options(args.nfe, args.episodes, args.horizon),
+                run_epochs)
 
     def named(m, seed):  # table.json's times: a method's run by its name, its other seeds' by name and seed
         return m if seed == args.seeds[0] else f"{m}-seed{seed}"
@@ -165,7 +184,7 @@ def main(argv=None):
         per_seed = {m: [[r["success"] for r in runs[m, s]["results"]] for s in args.seeds] for m in args.methods}
         table = {m: [statistics.fmean(c) for c in zip(*per_seed[m])] for m in args.methods}
         stages = {m: {name: [statistics.fmean(runs[m, s]["results"][i]["stages"][name] for s in args.seeds)
-                             for i in range(len(NFES))]
+                             for i in range(len(args.nfe))]
                       for name in runs[m, args.seeds[0]]["results"][0]["stages"]}
                   for m in args.methods if all("stages" in runs[m, s]["results"][0] for s in args.seeds)}
         ceiling = expert_ceiling(data)
@@ -177,17 +196,18 @@ def main(argv=None):
               f"{run_files.seeds_text(args.seeds)} "
               f"({time.time() - start:.0f} s); ours, paper's in brackets"
               + ("; the expert on its recording:" if ceiling is not None else ":") + "\n"
-              + format_table(args.task, table, ceiling))
+              + format_table(args.task, table, ceiling, args.nfe))
         if stages:
-            print(format_stages(stages))
+            print(format_stages(stages, args.nfe))
         run_files.print_times([(PAPER_NAMES.get(m, m) + (f" seed {seed}" if several else ""), times[named(m, seed)])
                                for m, seed in order])
-        (out / "table.json").write_text(json.dumps({"task": args.task, "epochs": epochs,
-                                                    **run_files.seed_keys(args.seeds, table_seeds=per_seed),
-                                                    "episodes": args.episodes, "horizon": horizon, "nfe": NFES,
-                                                    "table": table, "stages": stages, "paper": PAPER.get(args.task),
-                                                    "expert": ceiling, "steps": steps, "times": times}, indent=2))
-        print(f"written: {out / 'table.json'}")
+        summary = out / f"table{recipe.suffix()}.json"
+        summary.write_text(json.dumps({"task": args.task, "epochs": epochs,
+                                       **run_files.seed_keys(args.seeds, table_seeds=per_seed),
+                                       "episodes": args.episodes, "horizon": horizon, "nfe": args.nfe,
+                                       "table": table, "stages": stages, "paper": PAPER.get(args.task),
+                                       "expert": ceiling, "steps": steps, "times": times}, indent=2))
+        print(f"written: {summary}")
     example = run_files.example_commands(*options(*order[0]))
     path = record(args, argv, data, runs, ceiling, example, load)
     print(f"written: {path}")

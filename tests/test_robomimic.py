@@ -493,6 +493,19 @@ def test_table_script_trains_and_evaluates_on_transport(tmp_path, capsys):
                              ("RMF-v", 5, 100.0, 0.0, 100.0), ("RMF-v", 10, 100.0, 0.0, 0.0)]
     assert (folder / "ckpt" / "model.safetensors").stat().st_mtime_ns == written
 
+    # --recipe fast at NFE 1 and 10: RMF-v trained under it in a run of its own, into a result file of its own
+    paper_table = (tmp_path / "results" / "table5_transport.json").read_text()
+    robomimic_table.main([*command[:-len(TINY) - 1], "--recipe", "fast", "--nfe", "1", "10", "--", *TINY])
+    fast = json.loads((tmp_path / "table" / "rmfp-v-fast-seed0" / "eval.json").read_text())
+    assert fast["config"]["recipe"] == "fast" and [r["nfe"] for r in fast["results"]] == [1, 10]
+    recorded = json.loads((tmp_path / "results" / "table5_transport_fast.json").read_text())
+    assert [(r["method"], r["nfe"], r["success"]) for r in recorded["rows"]] == [
+        ("RMF-v", r["nfe"], r["success"]) for r in fast["results"]]
+    assert [(r["nfe"], r["success"]) for r in recorded["paper"]] == [(1, 90.0), (10, 92.0)]
+    assert any(note.startswith("--recipe fast: RMF-v fast at 1 epochs") for note in recorded["notes"])
+    assert (tmp_path / "results" / "table5_transport.json").read_text() == paper_table
+    assert json.loads((tmp_path / "table" / "table_fast.json").read_text())["nfe"] == [1, 10]
+
 
 def test_train_on_transport_cameras(tmp_path):
     """--obs image: the state and the four cameras of every window go through train.py to a checkpoint
