@@ -33,8 +33,9 @@ python -m benchmarks.pusht_budget --methods rmfp-v --epochs 30 60 --recipe fast
 table3_kitchen_fast | Beyond the paper: one step sooner, Table III under --recipe fast | python -m \
 benchmarks.kitchen_table --methods rmfp-v --recipe fast
 consistency | Beyond the paper: one step sooner, the one jump against K jumps | python -m benchmarks.consistency \
---runs runs/lasa_table/WShape-rmfp-v-seed0 runs/lasa_table/WShape-rmfp-v-fast-seed0 runs/pusht_table/rmfp-v-seed0 \
-runs/pusht_table/rmfp-v-fast-seed0
+--runs runs/lasa_table/WShape-rmfp-v-seed0 runs/lasa_table/WShape-rmfp-v-fast-seed0 runs/lasa_table/WShape-rmfp-x1-seed0 \
+runs/pusht_table/rmfp-v-seed0 runs/pusht_table/rmfp-v-fast-seed0 runs/pusht_budget/rmfp-v-e60-seed0 \
+runs/pusht_budget/rmfp-v-fast-e60-seed0
 latency | Speed: one chunk's latency | python -m benchmarks.latency
 train_step | Speed: one training step | python -m benchmarks.train_step
 train_step_recipes | Speed: the training recipes' steps | python -m benchmarks.train_step --name train_step_recipes \
