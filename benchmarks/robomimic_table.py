@@ -138,8 +138,9 @@ def record(args, argv, data, runs, ceiling, example, load):
                       for stage in evaluations[0].get("stages", {})}
             stage_names.update({run_files.key_of(stage): stage for stage in evaluations[0].get("stages", {})})
             rows.append(run_files.seeded_row(name, nfe, success=[e["success"] for e in evaluations], **stages))
-            if not math.isnan(paper_value(args.task, method, nfe)):
-                paper.append({"method": name, "nfe": nfe, "success": paper_value(args.task, method, nfe)})
+            value = paper_value(args.task, method, nfe)
+            if not math.isnan(value):
+                paper.append({"method": name, "nfe": nfe, "success": value})
     metrics = [result_files.Metric("success", "success %", ".1f"),
                *(result_files.Metric(key, f"{stage} %", ".1f") for key, stage in stage_names.items())]
     horizon = args.horizon or robomimic.ROBOSUITE[args.task]["horizon"]
